@@ -1,0 +1,25 @@
+# The two commands for a fresh machine: `make demo` and `make test`.
+# Each creates .venv and installs the project (with its test extra) when missing.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test install bench
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -m pip install -q --disable-pip-version-check --upgrade pip >&2
+	@$(PY) -m pip install -q --disable-pip-version-check -e '.[test]' >&2
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	@$(VENV)/bin/microscene demo
+
+test: $(STAMP)
+	@$(PY) -m pytest -q -p no:cacheprovider
+
+bench: $(STAMP)
+	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

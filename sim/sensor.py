@@ -1,0 +1,242 @@
+"""The MISI line-scanner sensor model: pixel rays, optical blur, band-correlated noise, counts.
+
+Geometry follows ``sim.pose`` (body boresight +y, scan mirror in the body y-z
+plane because MISI lies on its side) and ``sim.instrument`` (sample 0 looks
+highest). Effects follow the thesis: the PSF of sec. 3.2.6 (Fig. 3.21), the
+noise of sec. 3.2.7 (PCA of a dark region's covariance, normals scaled by the
+component standard deviations, inverse rotation), gain and bias of sec. 2.2.1.1
+(radiance = gain * (counts - bias)).
+
+Reproducibility: every random draw that belongs to a line comes from
+``line_rng(seed, stream, line_index)``, so a line's rays and noise do not
+depend on which chunk of lines it was rendered in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import ndimage
+
+from sim.instrument import Instrument
+from sim.pose import Pose, rotation_matrix
+
+#: Independent random streams of one line (the second word of the seed sequence).
+STREAM_SUBPIXEL, STREAM_NOISE, STREAM_SKY = 1, 2, 3
+
+
+def line_rng(seed: int, stream: int, line_index: int) -> np.random.Generator:
+    """The generator of one line's draws in one stream; independent of chunking."""
+    return np.random.default_rng([int(seed), int(stream), int(line_index)])
+
+
+# --- geometry --------------------------------------------------------------------------------------------------
+
+
+def _pose_angles(poses) -> np.ndarray:
+    """``(lines, 3)`` roll, pitch, yaw [deg] of a Pose or a sequence of them."""
+    poses = [poses] if isinstance(poses, Pose) else list(poses)
+    return np.array([[p.roll_deg, p.pitch_deg, p.yaw_deg] for p in poses], float).reshape(-1, 3)
+
+
+def subpixel_offsets(oversampling: int, rng: np.random.Generator | None = None) -> np.ndarray:
+    """Stratified sub-sample positions ``(N*N, 2)`` in [0, 1)^2 of one pixel: (along scan, across scan).
+
+    Sub-sample ``k = i * N + j`` lies in stratum ``i`` along the mirror scan and
+    ``j`` across it (along the turntable motion): at the stratum centre without
+    ``rng``, uniformly jittered inside the stratum with it.
+    """
+    n = int(oversampling)
+    if n < 1:
+        raise ValueError(f"oversampling: {n} must be at least 1")
+    i, j = np.divmod(np.arange(n * n), n)
+    jitter = np.full((n * n, 2), 0.5) if rng is None else rng.random((n * n, 2))
+    return (np.stack([i, j], -1) + jitter) / n
+
+
+def pixel_directions(instrument: Instrument, poses, oversampling: int | None = None,
+                     rng: np.random.Generator | Sequence[np.random.Generator] | None = None) -> np.ndarray:
+    """Scene-frame unit rays ``(lines, samples, N*N, 3)`` of every sub-sample of every pixel.
+
+    Sample ``s`` of a line covers elevations (relative to the boresight)
+    ``scan_angle_start_deg - [s, s + 1] * ifov_deg`` and azimuths (relative to
+    the line's yaw) ``[-1/2, 1/2] * ifov_deg``; its ``N x N`` sub-samples are
+    stratified in that IFOV (``subpixel_offsets``). The body-frame ray of
+    azimuth offset ``a`` and elevation ``e`` is ``(sin a cos e, cos a cos e,
+    sin e)``, turned into the scene by the line's pose (``sim.pose.rotation_matrix``).
+
+    ``poses``: one ``Pose`` or a sequence (one per line). ``rng``: ``None``
+    (sub-sample centres), a Generator (the same jitter for every line) or one
+    Generator per line (what the renderer passes, from ``line_rng``).
+    """
+    n = instrument.oversampling if oversampling is None else int(oversampling)
+    angles = _pose_angles(poses)
+    lines = len(angles)
+    if rng is None or isinstance(rng, np.random.Generator):
+        offsets = np.broadcast_to(subpixel_offsets(n, rng), (lines, n * n, 2))
+    else:
+        if len(rng) != lines:
+            raise ValueError(f"rng: {len(rng)} generators for {lines} lines")
+        offsets = np.stack([subpixel_offsets(n, g) for g in rng])
+    ifov = np.radians(instrument.ifov_deg)
+    s = np.arange(instrument.pixels_per_line, dtype=float)
+    elev = np.radians(instrument.scan_angle_start_deg) - (s[None, :, None] + offsets[:, None, :, 0]) * ifov
+    azim = np.broadcast_to((offsets[:, None, :, 1] - 0.5) * ifov, elev.shape)
+    body = np.stack([np.sin(azim) * np.cos(elev), np.cos(azim) * np.cos(elev), np.sin(elev)], -1)
+    rot = rotation_matrix(angles[:, 0], angles[:, 1], angles[:, 2])  # (lines, 3, 3)
+    return np.einsum("lij,lskj->lski", rot, body)
+
+
+# --- optics ----------------------------------------------------------------------------------------------------
+
+
+def _gauss_1d(sigma_px: float, size: int) -> np.ndarray:
+    x = np.arange(size, dtype=float) - size // 2
+    return np.exp(-x * x / (2.0 * sigma_px * sigma_px)) / (np.sqrt(2.0 * np.pi) * sigma_px)
+
+
+def psf_kernel(sigma_x_px: float, sigma_y_px: float, size: int = 7) -> np.ndarray:
+    """The thesis's PSF kernel (Eq. 3.1, Fig. 3.21): ``(size, size)``, rows y (lines), columns x (samples).
+
+    ``exp(-(x^2 / 2 sx^2 + y^2 / 2 sy^2)) / (2 pi sx sy)`` sampled at integer
+    offsets from the centre, *not* normalised (Fig. 3.21 sums to 0.99996);
+    ``apply_psf`` normalises it.
+    """
+    if size < 1 or size % 2 == 0:
+        raise ValueError(f"size: {size} must be a positive odd number")
+    if sigma_x_px <= 0 or sigma_y_px <= 0:
+        raise ValueError(f"sigma: ({sigma_x_px}, {sigma_y_px}) px must be positive")
+    return np.outer(_gauss_1d(sigma_y_px, size), _gauss_1d(sigma_x_px, size))
+
+
+def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int = 7) -> np.ndarray:
+    """Blur each band of ``cube`` ``(lines, samples, bands)`` by the normalised ``psf_kernel``.
+
+    The kernel is separable, so it is applied as two 1-D passes (lines, then
+    samples). Edges are mirrored (``scipy.ndimage`` mode ``"reflect"``,
+    ``d c b a | a b c d``): no light is lost or invented at the image border,
+    so a flat field stays flat and keeps its mean. A zero sigma leaves that
+    axis unblurred. Returns the input's floating dtype.
+    """
+    cube = np.asarray(cube)
+    dtype = cube.dtype if np.issubdtype(cube.dtype, np.floating) else np.float64
+    out = cube.astype(np.float64)
+    for axis, sigma in ((0, sigma_y_px), (1, sigma_x_px)):
+        if sigma > 0:
+            k = _gauss_1d(sigma, size)
+            out = ndimage.correlate1d(out, k / k.sum(), axis=axis, mode="reflect")
+    return out.astype(dtype, copy=False)
+
+
+# --- noise -----------------------------------------------------------------------------------------------------
+
+
+def principal_components(covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (descending, negative round-off set to 0) and eigenvectors (columns) of a band covariance."""
+    c = np.asarray(covariance, float)
+    if c.ndim != 2 or c.shape[0] != c.shape[1]:
+        raise ValueError(f"covariance: shape {c.shape} is not square")
+    if not np.allclose(c, c.T, rtol=1e-10, atol=1e-12 * max(np.abs(c).max(), 1e-300)):
+        raise ValueError("covariance: not symmetric")
+    w, v = np.linalg.eigh(c)
+    return np.clip(w[::-1], 0.0, None), v[:, ::-1]
+
+
+def correlated_noise(shape, covariance: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Zero-mean noise of ``shape`` (last axis = bands) with the band ``covariance``, as in thesis sec. 3.2.7.
+
+    The covariance is rotated to its principal components (sorted by
+    decreasing variance, as ENVI's forward PC rotation sorts them);
+    uncorrelated normals are scaled by the component standard deviations in
+    that order and rotated back (inverse PC rotation). Units are the
+    covariance's (counts^2 gives counts).
+    """
+    w, v = principal_components(covariance)
+    shape = tuple(shape)
+    if shape[-1] != len(w):
+        raise ValueError(f"shape: last axis {shape[-1]} is not the covariance's {len(w)} bands")
+    pcs = rng.standard_normal(shape) * np.sqrt(w)
+    return pcs @ v.T
+
+
+def covariance_from_dark(dark) -> np.ndarray:
+    """Band covariance ``(bands, bands)`` [counts^2] of dark (shutter-closed) counts.
+
+    ``dark`` is a ``(lines, samples, bands)`` cube or a sequence of them (e.g.
+    the dark regions at the start and the end of a scan). Each region's own
+    mean is removed before pooling, so a bias that differs between the regions
+    (thesis sec. 3.2.5: ~7 counts) does not inflate the noise.
+    """
+    regions = [np.asarray(dark)] if isinstance(dark, np.ndarray) else [np.asarray(d) for d in dark]
+    bands = regions[0].shape[-1]
+    scatter, dof = np.zeros((bands, bands)), 0
+    for r in regions:
+        x = r.reshape(-1, r.shape[-1]).astype(np.float64)
+        if x.shape[1] != bands:
+            raise ValueError(f"dark: regions with {bands} and {x.shape[1]} bands")
+        if len(x) < 2:
+            continue
+        x = x - x.mean(0)
+        scatter += x.T @ x
+        dof += len(x) - 1
+    if dof < bands:
+        raise ValueError(f"dark: {dof + len(regions)} dark pixels cannot estimate a {bands}-band covariance")
+    return scatter / dof
+
+
+def line_noise(line_indices, samples: int, covariance: np.ndarray, seed: int) -> np.ndarray:
+    """Correlated noise ``(len(line_indices), samples, bands)`` drawn line by line from ``line_rng``."""
+    bands = np.shape(covariance)[0]
+    return np.stack([correlated_noise((samples, bands), covariance, line_rng(seed, STREAM_NOISE, i))
+                     for i in np.atleast_1d(line_indices)]).reshape(-1, samples, bands)
+
+
+# --- electronics -----------------------------------------------------------------------------------------------
+
+
+def _per_band(values, cube_ndim: int, name: str, bands: int) -> np.ndarray:
+    """A per-band ``(bands,)`` or per-line-per-band ``(lines, bands)`` table broadcastable to a cube."""
+    v = np.asarray(values, float)
+    if v.shape[-1:] != (bands,) or v.ndim > 2:
+        raise ValueError(f"{name}: shape {v.shape} is neither ({bands},) nor (lines, {bands})")
+    return v[:, None, :] if v.ndim == 2 and cube_ndim == 3 else v
+
+
+def to_counts(radiance: np.ndarray, gain, bias, bit_depth: int,
+              noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Digital counts of a radiance cube [W m-2 sr-1 um-1]: the inverse of radiance = gain * (counts - bias).
+
+    ``counts = round(radiance / gain + bias + noise)`` (round half to even),
+    then limited to the ADC range ``[0, 2**bit_depth - 1]``. ``gain`` is
+    per band; ``bias`` [counts] per band or per line and band; ``noise``
+    [counts] has the cube's shape. Returns ``(counts uint16, saturated bool)``:
+    ``saturated`` marks every value that fell outside the ADC range and was
+    held at its limit, so nothing is clipped silently.
+    """
+    radiance = np.asarray(radiance)
+    bands = radiance.shape[-1]
+    full_scale = 2 ** int(bit_depth) - 1
+    if not 1 <= int(bit_depth) <= 16:
+        raise ValueError(f"bit_depth: {bit_depth} does not fit uint16")
+    gain = _per_band(gain, radiance.ndim, "gain", bands)
+    if np.any(gain <= 0):
+        raise ValueError("gain: every band's gain must be positive")
+    x = radiance / gain + _per_band(bias, radiance.ndim, "bias", bands)
+    if noise is not None:
+        x = x + noise
+    q = np.rint(x)
+    saturated = ~((q >= 0) & (q <= full_scale))  # NaN radiance is out of range too
+    return np.clip(np.nan_to_num(q, nan=full_scale), 0, full_scale).astype(np.uint16), saturated
+
+
+def dark_lines(n_lines: int, samples: int, bias, bit_depth: int,
+               noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Counts of lines taken with the shutter closed: bias plus noise, no scene (thesis sec. 2.2.1.1).
+
+    ``bias`` [counts] per band or per line and band; ``noise`` ``(n_lines,
+    samples, bands)`` [counts]. Returns ``(counts uint16, saturated bool)``.
+    """
+    bands = np.shape(bias)[-1]
+    zero = np.zeros((n_lines, samples, bands))
+    return to_counts(zero, np.ones(bands), bias, bit_depth, noise)
