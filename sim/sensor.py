@@ -15,12 +15,34 @@ depend on which chunk of lines it was rendered in.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
 from sim.instrument import Instrument
 from sim.pose import Pose, rotation_matrix
+
+@dataclass(frozen=True)
+class SensorEffects:
+    """Which sensor effects a render applies (the parameters themselves live in ``Instrument``).
+
+    ``noise_source`` ``"config"`` takes the band covariance of the board model
+    (``Instrument.noise_covariance_counts2``); ``"dark"`` the one the caller
+    estimated from a record's dark lines (``covariance_from_dark``).
+    """
+
+    psf: bool = True
+    psf_size: int = field(default=7, metadata={"min": 1, "max": 99, "units": "px, odd kernel side"})
+    noise: bool = True
+    noise_source: str = field(default="config", metadata={"choices": ("config", "dark")})
+    oversampling: int | None = field(default=None, metadata={"min": 1, "max": 16,
+                                                               "units": "sub-samples per pixel side (None: the instrument's)"})
+
+    def __post_init__(self):
+        if self.psf_size % 2 == 0:
+            raise ValueError(f"psf_size: {self.psf_size} must be odd")
+
 
 #: Independent random streams of one line (the second word of the seed sequence).
 STREAM_SUBPIXEL, STREAM_NOISE, STREAM_SKY = 1, 2, 3

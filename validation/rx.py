@@ -108,14 +108,14 @@ def _accum_col(col1, col2, cc, s1, s2, sgn, second):
 
 
 @njit(nogil=True, cache=False)
-def _cholesky(A, L, B, rcond):
-    """L L^T = A.  0: fine, 1: a pivot below rcond * A_kk, 2: not positive definite."""
+def _cholesky(A, L, B, rcond, floor):
+    """L L^T = A.  0: fine, 1: a pivot below rcond * A_kk, 2: a pivot <= floor."""
     flag = 0
     for j in range(B):
         d = A[j, j]
         for k in range(j):
             d -= L[j, k] * L[j, k]
-        if not (d > 0.0):
+        if not (d > floor):
             return 2
         if d < rcond * A[j, j]:
             flag = 1
@@ -139,25 +139,29 @@ def _forward(L, v, y, B):
 
 
 @njit(nogil=True, cache=False)
-def _factor(M, L, B, rcond, ridge):
-    """Factor M, regularising it if needed; returns the inversion status."""
-    st = _cholesky(M, L, B, rcond)
+def _factor(M, L, B, rcond, ridge, floor):
+    """Factor M, regularising it if needed; returns the inversion status.
+
+    ``floor`` is the variance below which a pivot is rounding noise (a
+    constant window), which no ridge can make meaningful.
+    """
+    st = _cholesky(M, L, B, rcond, floor)
     if st == 0:
         return WELL_POSED
     tr = 0.0
     for k in range(B):
         tr += M[k, k]
     lam = ridge * tr / B
-    if not (lam > 0.0) or not math.isfinite(lam):
+    if not (lam > floor) or not math.isfinite(lam):
         return FAILED
     for k in range(B):
         M[k, k] += lam
-    st = _cholesky(M, L, B, 0.0)
+    st = _cholesky(M, L, B, 0.0, floor)
     return REGULARISED if st == 0 else FAILED
 
 
 @njit(nogil=True, cache=False)
-def _rx_rows(X, r_start, r_stop, wo, wi, spy, matched, bvec, rcond, ridge, out, status):
+def _rx_rows(X, r_start, r_stop, wo, wi, spy, matched, bvec, rcond, ridge, floor, out, status):
     R, C, B = X.shape
     P = B * (B + 1) // 2
     # SPy needs the inner window's covariance too; the thesis form only its sum.
@@ -223,7 +227,7 @@ def _rx_rows(X, r_start, r_stop, wo, wi, spy, matched, bvec, rcond, ridge, out, 
                         v = ((so2[p] - si2[p]) - n * mu[k] * mu[l]) / (n - 1)
                         M[k, l] = v; M[l, k] = v
                         p += 1
-                st = _factor(M, L, B, rcond, ridge)
+                st = _factor(M, L, B, rcond, ridge, floor)
                 status[r, c] = st
                 if st == FAILED:
                     out[r, c] = np.nan
@@ -245,7 +249,7 @@ def _rx_rows(X, r_start, r_stop, wo, wi, spy, matched, bvec, rcond, ridge, out, 
                         v = so2[p] / n - mu[k] * mu[l]
                         M[k, l] = v; M[l, k] = v
                         p += 1
-                st = _factor(M, L, B, rcond, ridge)
+                st = _factor(M, L, B, rcond, ridge, floor)
                 if st == FAILED:
                     out[r, c] = np.nan; status[r, c] = FAILED
                     continue
@@ -295,6 +299,8 @@ def _run(cube, window, target, spy, b, rcond, ridge, n_threads):
         raise ValueError("window and target must be odd with 1 <= target <= window")
     X = _as_cube(cube)
     R, C, B = X.shape
+    # Running sums round at ~1e-13 of the centred data's mean square.
+    floor = 1e-12 * float(np.mean(X * X)) if X.size else 0.0
     if spy and (window > R or window > C):
         raise ValueError("mode='spy' needs the outer window to fit in the image")
     out = np.empty((R, C), np.float64)
@@ -307,7 +313,7 @@ def _run(cube, window, target, spy, b, rcond, ridge, n_threads):
 
     def work(r0, r1):
         _rx_rows(X, r0, r1, window, target, spy, matched, bvec, float(rcond), float(ridge),
-                 out, status)
+                 floor, out, status)
 
     run_blocks(work, row_blocks(R, nt, max(16, window)), nt)
     return out, status
@@ -440,7 +446,7 @@ def rx_global(cube, *, rcond: float = 1e-10, ridge: float = 1e-6, full_output: b
     S = np.cov(D[ok], rowvar=False).reshape(B, B)
     L = np.zeros((B, B))
     Sf = np.array(S)
-    st = _factor(Sf, L, B, rcond, ridge)
+    st = _factor(Sf, L, B, rcond, ridge, 1e-12 * float(np.mean(D[ok] ** 2)))
     out = np.full(R * C, np.nan)
     if st != FAILED:
         from scipy.linalg import solve_triangular

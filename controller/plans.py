@@ -1,0 +1,395 @@
+"""The collection plan: one hourly panorama (thesis sec. 3.1.2-3.1.3) as a generator of engine messages.
+
+Phases (checkpoints): ``preflight`` (every device answers, weather within the
+limits) -> ``safe`` (shutter closed) -> ``move_to_start`` (spectrometer
+configured, turntable at the run-up angle) -> ``dark_start`` -> ``scan`` ->
+``dark_end`` -> ``park``. The three acquisition phases form one cube and are
+not resumable; the others are.
+
+Acquisition. The spectrometer runs from the first dark line to the last. The
+turntable starts flying at ``instrument.angular_velocity_deg_s`` (one IFOV per
+line at the line rate) as the first dark lines are taken, from
+``start - dark_lines_start`` IFOVs, so it is at speed and at the start angle
+when the shutter opens; the dark lines at the start are its run-up. After
+``lines_per_scan`` open lines the shutter closes, the end dark lines are taken
+while the table runs on, then the table stops and parks.
+
+Line stamps. Time: the spectrometer's clock, mapped to the host's monotonic
+clock by the first frame's arrival, and the monotonic clock to UTC once per run
+(:class:`RunClock`); line intervals are as exact as the device clock, the UTC
+stamps carry one constant offset (the first frame's transfer latency, well
+under a millisecond on 127.0.0.1, plus the host clock's UTC error). Angle:
+linear interpolation in time between encoder readings polled during the flight
+(each reading stamped at the midpoint of its request and reply). At constant
+velocity ``v`` the error is at most ``v * rtt / 2`` plus the encoder's
+readback noise (``rtt`` the poll round trip, a few ms on a 115200-baud pty:
+about 0.002 deg = 0.03 IFOV for the full scan); ``Acquisition.encoder_rtt_s``
+records the round trips measured.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import bisect
+import collections
+import datetime as dt
+import shutil
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.collection_config import CollectionConfig
+from controller.engine import Plan, call, checkpoint, spawn
+from controller.records import RecordWriter
+from controller.weather_log import WeatherService, snapshot_row
+from drivers.base import DeviceError, LineFrame, ProtocolError, Shutter, Spectrometer, Turntable, WeatherStation
+from sim.instrument import Instrument
+from sim.pose import Mount, mount_pose
+
+
+#: Bad frames / gaps tolerated in one acquisition before the spectrometer counts as lost.
+MAX_BAD_FRAMES = 50
+
+
+@dataclass
+class Devices:
+    turntable: Turntable
+    shutter: Shutter
+    weather: WeatherStation
+    spectrometer: Spectrometer
+
+    def all(self):
+        return [self.turntable, self.shutter, self.weather, self.spectrometer]
+
+
+class RunClock:
+    """The host's monotonic clock mapped to UTC once per run."""
+
+    def __init__(self):
+        m0 = time.monotonic()
+        self.utc0 = dt.datetime.now(dt.timezone.utc)
+        self.mono0 = (m0 + time.monotonic()) / 2
+
+    def utc(self, mono: float) -> dt.datetime:
+        return self.utc0 + dt.timedelta(seconds=mono - self.mono0)
+
+
+class Refused(Exception):
+    """The hour is refused before it starts (the reason is the message)."""
+
+
+def record_bytes(instrument: Instrument) -> int:
+    """Bytes a full record takes: the raw cube plus a generous allowance for the text files."""
+    cube = instrument.total_lines * instrument.pixels_per_line * instrument.bands * 2
+    return cube + instrument.total_lines * 400 + 1_000_000
+
+
+def check_disk(folder: Path, instrument: Instrument, min_free_mb: float) -> None:
+    """Refuse when the record would leave less than ``min_free_mb`` free on the disk holding *folder*."""
+    probe = Path(folder)
+    while not probe.exists():
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    need = record_bytes(instrument)
+    if free - need < min_free_mb * 1e6:
+        raise Refused(f"disk nearly full: {free / 1e6:.0f} MB free on {probe}, the record needs "
+                      f"{need / 1e6:.0f} MB and {min_free_mb:g} MB must stay free")
+
+
+@dataclass
+class CollectionContext:
+    devices: Devices
+    record: RecordWriter
+    config: CollectionConfig
+    instrument: Instrument
+    mount: Mount
+    weather: WeatherService
+    start_angle_deg: float
+    homed: bool = False
+    clock: RunClock = field(default_factory=RunClock)
+    acquisition: "Acquisition | None" = None
+    on_event: Callable[..., None] | None = None
+
+    def __post_init__(self):
+        if self.on_event is None:
+            self.on_event = self.record.event
+
+    @property
+    def timeout(self) -> float:
+        return self.config.device_timeout_s
+
+
+class Acquisition:
+    """Reads the spectrometer's lines, stamps them (UTC, interpolated encoder angle, pose) and
+    appends them to the record from a writer thread, so fsyncs never delay the encoder polls."""
+
+    QUICKLOOK_LINES = 64
+
+    def __init__(self, ctx: CollectionContext):
+        self.ctx = ctx
+        self.dark_start = self.open_lines = self.dark_end = self.lines = 0
+        self.dropped = self.bad_frames = 0
+        self.dark_end_target: int | None = None
+        self.band = int(ctx.instrument.band_index(ctx.config.quicklook_band_nm)[0])
+        self.quicklook: collections.deque[np.ndarray] = collections.deque(maxlen=self.QUICKLOOK_LINES)
+        self.encoder_t: list[float] = []
+        self.encoder_deg: list[float] = []
+        self.encoder_rtt_s: list[float] = []
+        self.line_mono: list[float] = []
+        self.arrival_mono: list[float] = []
+        self._offset: float | None = None
+        self._pending: collections.deque[tuple[LineFrame, float]] = collections.deque()
+        self._changed = asyncio.Condition()
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="record-writer")
+        self._write_error: BaseException | None = None
+        self._last_write: Future | None = None
+        self._last_index: int | None = None
+        self._encoder_done = asyncio.Event()
+        self._prev_written = -1
+
+    # -- what the plan waits for ----------------------------------------------
+    async def wait_until(self, predicate) -> None:
+        async with self._changed:
+            await self._changed.wait_for(predicate)
+
+    @property
+    def line_rate_hz(self) -> float | None:
+        t = self.line_mono[-21:]
+        return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 2 and t[-1] > t[0] else None
+
+    # -- the background task -------------------------------------------------------
+    def _finished(self) -> bool:
+        return self.dark_end_target is not None and self.dark_end >= self.dark_end_target
+
+    def _take(self, frame: LineFrame) -> None:
+        arrival = time.monotonic()
+        if self._offset is None:
+            self._offset = arrival - frame.device_time_s
+        self.arrival_mono.append(arrival)
+        if self._last_index is not None and frame.index != self._last_index + 1:
+            self.dropped += frame.index - self._last_index - 1
+        self._last_index = frame.index
+        self._pending.append((frame, frame.device_time_s + self._offset))
+        self._release(final=False)
+        if self._write_error is not None:
+            raise self._write_error
+
+    async def run(self) -> None:
+        ctx = self.ctx
+        spec, tt = ctx.devices.spectrometer, ctx.devices.turntable
+        encoder = asyncio.ensure_future(self._poll_encoder(tt))
+        try:
+            await spec.arm(timeout=ctx.timeout)
+            await spec.start(timeout=ctx.timeout)
+            while not self._finished():
+                try:
+                    async for frame in spec.frames(timeout=ctx.timeout):
+                        if encoder.done():
+                            encoder.result()  # the turntable was lost: raise its error
+                        self._take(frame)
+                        if self._finished():
+                            break
+                except ProtocolError as e:
+                    # A gap or a bad frame: the line is lost, the link goes on (the next frame is flagged).
+                    self.bad_frames += 1
+                    ctx.on_event("line_error", error=str(e), lines=self.lines)
+                    if self.bad_frames > MAX_BAD_FRAMES:
+                        raise
+            await spec.stop(timeout=ctx.timeout)
+            self._encoder_done.set()
+            await encoder
+        finally:
+            if not encoder.done():
+                encoder.cancel()
+            await asyncio.gather(encoder, return_exceptions=True)
+            self._release(final=True)
+            await asyncio.get_running_loop().run_in_executor(None, self._drain_writer)
+        if self._write_error is not None:
+            raise self._write_error
+        async with self._changed:
+            self._changed.notify_all()
+
+    async def _poll_encoder(self, tt: Turntable) -> None:
+        period = self.ctx.config.encoder_poll_s
+        # The encoder itself where the stage has one (Zaber ``get encoder.pos``), else its position.
+        try:
+            read = tt.encoder_deg
+        except AttributeError:
+            read = tt.position_deg
+        while not self._encoder_done.is_set():
+            t0 = time.monotonic()
+            deg = await read(timeout=self.ctx.timeout)
+            t1 = time.monotonic()
+            self.encoder_t.append((t0 + t1) / 2)
+            self.encoder_deg.append(deg)
+            self.encoder_rtt_s.append(t1 - t0)
+            self._release(final=False)
+            await asyncio.sleep(max(0.0, period - (time.monotonic() - t1)))
+
+    def angle_at(self, mono: float) -> float:
+        """Encoder angle [deg] at host time *mono*, linear between the neighbouring readings."""
+        t, a = self.encoder_t, self.encoder_deg
+        if not t:
+            return float("nan")
+        i = bisect.bisect_left(t, mono)
+        if i == 0:
+            return a[0]
+        if i == len(t):
+            return a[-1]
+        w = (mono - t[i - 1]) / (t[i] - t[i - 1])
+        return a[i - 1] + w * (a[i] - a[i - 1])
+
+    def _release(self, final: bool) -> None:
+        """Stamp and write the lines whose time an encoder reading already brackets."""
+        wrote = False
+        while self._pending and (final or (self.encoder_t and self.encoder_t[-1] >= self._pending[0][1])):
+            frame, mono = self._pending.popleft()
+            self._write(frame, mono)
+            wrote = True
+        if wrote:
+            asyncio.ensure_future(self._notify())
+
+    async def _notify(self) -> None:
+        async with self._changed:
+            self._changed.notify_all()
+
+    def _write(self, frame: LineFrame, mono: float) -> None:
+        ctx = self.ctx
+        angle = self.angle_at(mono)
+        closed = bool(frame.shutter_closed)
+        flags = []
+        if self.lines and frame.index != self._prev_written + 1:
+            flags.append(f"after_gap_{frame.index - self._prev_written - 1}")
+        self._prev_written = frame.index
+        if closed:
+            if self.open_lines:
+                self.dark_end += 1
+            else:
+                self.dark_start += 1
+        else:
+            if self.dark_end:
+                flags.append("reopened")
+            self.open_lines += 1
+        self.lines += 1
+        self.line_mono.append(mono)
+        self.quicklook.append(np.asarray(frame.counts[:, self.band]))
+        fut = self._writer.submit(ctx.record.append_line, frame.counts, utc=ctx.clock.utc(mono), angle_deg=angle,
+                                  shutter="closed" if closed else "open", pose=mount_pose(angle, ctx.mount),
+                                  flags=";".join(flags), device_time_s=frame.device_time_s)
+        fut.add_done_callback(self._check_write)
+        self._last_write = fut
+
+    def _check_write(self, fut: Future) -> None:
+        if fut.exception() is not None and self._write_error is None:
+            self._write_error = fut.exception()
+
+    def _drain_writer(self) -> None:
+        self._writer.shutdown(wait=True)
+
+
+# -- steps ---------------------------------------------------------------------------
+async def preflight(ctx: CollectionContext) -> None:
+    """Every device answers (identities into the manifest); the weather is read (the suspenders judge it)."""
+    ids = {}
+    for dev in ctx.devices.all():
+        ident = await dev.identity(timeout=ctx.timeout)
+        ids[dev.name] = {"model": ident.model, "serial": ident.serial, "firmware": ident.firmware,
+                         "address": ident.address}
+    ctx.record.update_start(devices=ids)
+    obs = await ctx.weather.read_now()
+    ctx.record.event("preflight", devices=sorted(ids), weather=obs)
+
+
+async def shut_shutter(ctx: CollectionContext) -> None:
+    await ctx.devices.shutter.shut(timeout=ctx.timeout)
+
+
+async def move_to_start(ctx: CollectionContext) -> None:
+    ins, tt = ctx.instrument, ctx.devices.turntable
+    await ctx.devices.spectrometer.configure(bands=ins.bands, pixels=ins.pixels_per_line,
+                                             line_period_s=1.0 / ins.line_rate_hz,
+                                             integration_s=ins.integration_ms / 1000.0, timeout=ctx.timeout)
+    if not ctx.homed:
+        await tt.home(timeout=ctx.config.move_timeout_s)
+        ctx.homed = True
+    await tt.move_abs_deg(runup_angle_deg(ctx), wait=True, timeout=ctx.config.move_timeout_s)
+
+
+def runup_angle_deg(ctx: CollectionContext) -> float:
+    """Where the flight starts: the start angle less the dark lines' worth of IFOVs."""
+    return ctx.start_angle_deg - ctx.instrument.dark_lines_start * ctx.instrument.ifov_deg
+
+
+async def start_flight(ctx: CollectionContext) -> None:
+    acq = ctx.acquisition
+    await acq.wait_until(lambda: acq.lines >= 1)
+    await ctx.devices.turntable.fly(ctx.instrument.angular_velocity_deg_s, timeout=ctx.timeout)
+    n = ctx.instrument.dark_lines_start
+    await acq.wait_until(lambda: acq.dark_start >= n)
+
+
+async def open_and_scan(ctx: CollectionContext) -> None:
+    acq = ctx.acquisition
+    await ctx.devices.shutter.open(timeout=ctx.timeout)
+    ctx.record.append_met(snapshot_row(ctx.weather.latest or {}, dt.datetime.now(dt.timezone.utc)))
+    n = ctx.instrument.lines_per_scan
+    await acq.wait_until(lambda: acq.open_lines >= n)
+
+
+async def shut_and_dark(ctx: CollectionContext, task: asyncio.Task) -> None:
+    acq = ctx.acquisition
+    await ctx.devices.shutter.shut(timeout=ctx.timeout)
+    acq.dark_end_target = ctx.instrument.dark_lines_end
+    await task
+    await ctx.devices.turntable.stop(timeout=ctx.timeout)
+    ctx.record.append_met(snapshot_row(ctx.weather.latest or {}, dt.datetime.now(dt.timezone.utc)))
+
+
+async def park(ctx: CollectionContext) -> None:
+    await ctx.devices.turntable.move_abs_deg(ctx.config.park_angle_deg, wait=True, timeout=ctx.config.move_timeout_s)
+
+
+def collection_plan(ctx: CollectionContext) -> Plan:
+    """The hourly panorama as engine messages (see the module docstring)."""
+    yield checkpoint("preflight")
+    yield call(preflight, ctx)
+    yield checkpoint("safe")
+    yield call(shut_shutter, ctx)
+    yield checkpoint("move_to_start")
+    yield call(move_to_start, ctx)
+    yield checkpoint("dark_start", resumable=False)
+    ctx.acquisition = Acquisition(ctx)
+    task = yield spawn(ctx.acquisition.run)
+    yield call(start_flight, ctx)
+    yield checkpoint("scan", resumable=False)
+    yield call(open_and_scan, ctx)
+    yield checkpoint("dark_end", resumable=False)
+    yield call(shut_and_dark, ctx, task)
+    yield checkpoint("park")
+    yield call(park, ctx)
+
+
+async def make_safe(devices: Devices, *, park_angle_deg: float | None, timeout: float) -> None:
+    """The safe pre-plan: shutter closed, turntable stopped (and parked when asked). Idempotent:
+    each action runs even if another fails; the failures are raised together after."""
+    errors = []
+    for what in ("shut", "stop", "park"):
+        try:
+            if what == "shut":
+                await devices.shutter.shut(timeout=timeout)
+            elif what == "stop":
+                await devices.turntable.stop(timeout=timeout)
+            elif park_angle_deg is not None:
+                await devices.turntable.move_abs_deg(park_angle_deg, wait=True, timeout=max(timeout, 60.0))
+        except (DeviceError, TimeoutError) as e:
+            errors.append(f"{what}: {e}")
+    try:
+        await devices.spectrometer.stop(timeout=timeout)
+    except (DeviceError, TimeoutError) as e:
+        errors.append(f"spectrometer stop: {e}")
+    if errors:
+        raise DeviceError("safe", "could not make everything safe: " + "; ".join(errors))

@@ -1,0 +1,53 @@
+"""What a record says about how it was made, and where its derived products live.
+
+The collection writes the exact site, instrument (quick sizes included) and
+mount it used into the manifest's start document (keys ``site``,
+``instrument``, ``mount``), so every derived product is rebuilt from the record
+alone. Derived products: ``sim/`` (the synthetic twin), ``calibrated.*``,
+``sim/calibrated.*``, ``validation/``, ``loop/``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from controller.config import load_data
+from controller.records import Record, RecordError
+from sim.instrument import Instrument
+from sim.pose import Mount
+from sim.site import Site
+
+
+def _doc(rec: Record, key: str, cls):
+    start = rec.manifest.get("start", {})
+    if key not in start:
+        raise RecordError(rec.path / "manifest.json", f"start document has no '{key}' (was it written by microscene collect?)")
+    data = dict(start[key])
+    if cls is Mount:
+        data["position_m"] = list(data["position_m"])
+    return load_data(data, cls, source=f"{rec.path / 'manifest.json'}:start.{key}")
+
+
+def instrument_of(rec: Record) -> Instrument:
+    inst = _doc(rec, "instrument", Instrument)
+    if (inst.pixels_per_line, inst.bands) != rec.cube.shape[1:]:
+        raise RecordError(rec.path / "raw.hdr", f"cube is {rec.cube.shape[1]} samples x {rec.cube.shape[2]} bands, "
+                                                f"the manifest's instrument {inst.pixels_per_line} x {inst.bands}")
+    return inst
+
+
+def site_of(rec: Record) -> Site:
+    return _doc(rec, "site", Site)
+
+
+def mount_of(rec: Record) -> Mount:
+    return _doc(rec, "mount", Mount)
+
+
+def require_complete(rec: Record, what: str) -> None:
+    if not rec.complete:
+        raise RecordError(rec.path, f"is incomplete ({'; '.join(rec.problems)}): cannot {what}")
+
+
+def sim_dir(rec_path: Path) -> Path:
+    return Path(rec_path) / "sim"

@@ -1,0 +1,63 @@
+"""``microscene schedule``: the hourly collection and the 5-minute weather log, until stopped.
+
+The controller (:class:`controller.collect.Controller`) serves its control
+socket, so ``microscene tui`` attaches to it; SIGINT / SIGTERM abort a running
+collection (recorded as aborted, hardware safe) and stop the controller.
+Each finished collection's record path is printed on its own line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from controller import collect
+from controller.scheduler import HourlySchedule, Scheduler
+from drivers.base import DeviceError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    collect.add_arguments(p)
+    p.add_argument("--run-now", action="store_true", help="start one collection at once, then keep the schedule")
+    p.add_argument("--hold", action="store_true", help="start with the schedule held (run-now still works)")
+
+
+async def serve(ctl: collect.Controller, *, run_now: bool = False, hold: bool = False) -> None:
+    stop = asyncio.Event()
+    collect.install_abort_signals(ctl.engine, stop)
+
+    async def job(due):
+        folder, outcome = await ctl.collect()
+        if folder is not None:
+            print(folder, flush=True)
+        return outcome
+
+    s = ctl.config.schedule
+    sched = Scheduler(HourlySchedule(minute=s.minute, misfire_grace_s=s.misfire_grace_s), job, on_event=ctl.event)
+    ctl.scheduler = sched
+    await ctl.start()
+    if hold:
+        sched.hold()
+    if run_now:
+        sched.run_now()
+    task = asyncio.ensure_future(sched.serve())
+    try:
+        await stop.wait()
+        while sched.running is not None:  # the abort closes the record first
+            await asyncio.sleep(0.05)
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await ctl.stop()
+
+
+def main(args) -> int:
+    try:
+        with collect.station(args) as (devices, _emus):
+            ctl = collect.make_controller(args, devices)
+            asyncio.run(serve(ctl, run_now=args.run_now, hold=args.hold))
+    except (NotImplementedError, RuntimeError, OSError, DeviceError) as e:
+        print(f"microscene schedule: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,240 @@
+"""Configuration dataclasses of the devices and their emulators.
+
+One dataclass per device, loaded strictly from ``configs/devices/<device>.toml``
+by ``controller.config.load``; each holds what the driver needs (address,
+framing, timeouts, unit conversions, reconnect policy) and an ``emulator``
+table with what only the emulated device needs (identity, physics, noise).
+Register maps of weather stations are data too: :class:`RegisterMap` is
+loaded from ``configs/devices/<station>_registers.toml``.
+
+Addresses: an empty ``url`` / ``host`` means "given at run time" (the
+emulator's pty or port); the controller fills it with ``dataclasses.replace``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Reconnect:
+    """Reconnect with exponential backoff: ``attempts`` tries, waits doubling from
+    ``backoff_s`` up to ``backoff_max_s``."""
+
+    attempts: int = field(default=5, metadata={"min": 1, "max": 1000})
+    backoff_s: float = field(default=0.05, metadata={"min": 0.0, "max": 60.0, "units": "s"})
+    backoff_max_s: float = field(default=2.0, metadata={"min": 0.0, "max": 600.0, "units": "s"})
+
+    def delays(self):
+        """The waits [s] before each retry after the first attempt."""
+        d = self.backoff_s
+        for _ in range(self.attempts - 1):
+            yield d
+            d = min(2.0 * d if d > 0 else 0.0, self.backoff_max_s)
+
+
+# --- turntable ---------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TurntableEmulatorConfig:
+    device_id: int = field(default=30222, metadata={"min": 0})
+    serial: str = "EMU-TT-0001"
+    firmware: str = "7.38"
+    #: Encoder counts per microstep and its readback noise.
+    encoder_noise_microsteps: float = field(default=0.5, metadata={"min": 0.0, "units": "microsteps rms"})
+    #: Speed of the homing move toward the home sensor at position 0.
+    home_speed_deg_s: float = field(default=30.0, metadata={"min": 0.001, "units": "deg/s"})
+    #: Where the stage sits at power-up (before homing it reports WR).
+    start_deg: float = field(default=0.0, metadata={"units": "deg"})
+
+
+@dataclass(frozen=True)
+class TurntableConfig:
+    """A Zaber rotary stage spoken to in Zaber ASCII (115200 8N1, LF)."""
+
+    url: str = ""
+    baudrate: int = field(default=115200, metadata={"choices": (9600, 19200, 38400, 57600, 115200)})
+    device: int = field(default=1, metadata={"min": 1, "max": 99})
+    axis: int = field(default=1, metadata={"min": 1, "max": 9})
+    model: str = "X-RST120AK"
+    timeout_s: float = field(default=1.0, metadata={"min": 0.01, "max": 60.0, "units": "s"})
+    microsteps_per_deg: float = field(default=4266.666667, metadata={"min": 1e-6, "units": "microsteps/deg"})
+    maxspeed_deg_s: float = field(default=20.0, metadata={"min": 1e-6, "units": "deg/s"})
+    accel_deg_s2: float = field(default=40.0, metadata={"min": 1e-6, "units": "deg/s2"})
+    limit_min_deg: float = field(default=-10.0, metadata={"units": "deg"})
+    limit_max_deg: float = field(default=370.0, metadata={"units": "deg"})
+    #: Longest a move / home may take before the driver gives up.
+    move_timeout_s: float = field(default=60.0, metadata={"min": 0.1, "units": "s"})
+    poll_interval_s: float = field(default=0.02, metadata={"min": 0.001, "units": "s"})
+    reconnect: Reconnect = field(default_factory=Reconnect)
+    emulator: TurntableEmulatorConfig = field(default_factory=TurntableEmulatorConfig)
+
+    def __post_init__(self):
+        if self.limit_min_deg >= self.limit_max_deg:
+            raise ValueError("limit_min_deg: must be below limit_max_deg")
+
+
+# --- shutter -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ShutterEmulatorConfig:
+    id_string: str = "THORLABS SC10 VERSION 1.07"
+    serial: str = "EMU-SC10-0001"
+    #: Mechanical open / close time of the shutter blade.
+    actuation_ms: float = field(default=6.0, metadata={"min": 0.0, "max": 1000.0, "units": "ms"})
+
+
+@dataclass(frozen=True)
+class ShutterConfig:
+    """A Thorlabs SC10 shutter controller (9600 8N1, CR, echo + value + ``> ``)."""
+
+    url: str = ""
+    baudrate: int = field(default=9600, metadata={"choices": (9600, 19200, 38400, 57600, 115200)})
+    model: str = "SC10"
+    timeout_s: float = field(default=1.0, metadata={"min": 0.01, "max": 60.0, "units": "s"})
+    #: How long the blade may take to reach the commanded state.
+    settle_timeout_s: float = field(default=0.5, metadata={"min": 0.001, "max": 60.0, "units": "s"})
+    poll_interval_s: float = field(default=0.005, metadata={"min": 0.0005, "units": "s"})
+    reconnect: Reconnect = field(default_factory=Reconnect)
+    emulator: ShutterEmulatorConfig = field(default_factory=ShutterEmulatorConfig)
+
+
+# --- weather -------------------------------------------------------------------
+
+#: Quantities the weather model provides, in METRICWX units.
+QUANTITIES = ("temperature", "dewpoint", "humidity", "pressure", "wind_speed", "wind_dir",
+              "radiation", "rain_accumulation", "rain_intensity", "device_id")
+
+#: The weewx observation names a station may report, with their METRICWX unit.
+WEEWX_UNITS = {"outTemp": "degree_C", "dewpoint": "degree_C", "outHumidity": "percent",
+               "pressure": "hPa", "windSpeed": "meter_per_second", "windGust": "meter_per_second",
+               "windDir": "degree_compass", "radiation": "watt_per_meter_squared",
+               "rain": "mm", "rainRate": "mm_per_hour"}
+
+
+@dataclass(frozen=True)
+class Register:
+    """One quantity in a station's Modbus map.
+
+    ``address`` is the PDU address (register number - 1); ``table`` ``input``
+    (function 04) or ``holding`` (03); ``type`` int16 / uint16 (one register,
+    value = raw / ``scale``) or float32 (two registers, ``word_order``);
+    ``invalid`` the raw value the station sends for "no measurement".
+    ``name`` is the weewx observation name; ``units`` the METRICWX unit.
+    """
+
+    name: str
+    address: int = field(metadata={"min": 0, "max": 65535})
+    type: str = field(metadata={"choices": ("int16", "uint16", "float32")})
+    units: str
+    #: What the station measures here (the emulator fills it from its weather model).
+    quantity: str = field(metadata={"choices": QUANTITIES})
+    statistic: str = field(default="instant", metadata={"choices": ("instant", "min", "max", "avg", "raw")})
+    #: The driver reports this register under ``name`` (a weewx observation name).
+    report: bool = False
+    table: str = field(default="input", metadata={"choices": ("input", "holding")})
+    scale: float = field(default=1.0, metadata={"min": 1e-12})
+    invalid: int = -1
+    word_order: str = field(default="big", metadata={"choices": ("big", "little")})
+    #: Decoded values outside [minimum, maximum] are a protocol error, not a reading.
+    minimum: float = -1e30
+    maximum: float = 1e30
+
+    @property
+    def count(self) -> int:
+        return 2 if self.type == "float32" else 1
+
+
+@dataclass(frozen=True)
+class RegisterMap:
+    station: str
+    registers: list[Register]
+
+    def __post_init__(self):
+        for r in self.registers:
+            if r.report and WEEWX_UNITS.get(r.name) != r.units:
+                raise ValueError(f"registers: {r.name!r} is reported but is not a weewx name in its "
+                                 f"METRICWX unit (expected one of {sorted(WEEWX_UNITS)} with its unit)")
+        names = [r.name for r in self.registers]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"registers: name {dup[0]!r} appears twice")
+
+
+@dataclass(frozen=True)
+class WeatherEmulatorConfig:
+    serial: str = "EMU-WXT-0001"
+    firmware: str = "3.86"
+    #: Site latitude / longitude for the sun the radiation follows.
+    latitude_deg: float = field(default=43.0, metadata={"min": -90.0, "max": 90.0})
+    longitude_deg: float = field(default=-77.6, metadata={"min": -180.0, "max": 180.0})
+    mean_temperature_c: float = field(default=18.0, metadata={"units": "degC"})
+    diurnal_amplitude_c: float = field(default=6.0, metadata={"min": 0.0, "units": "degC"})
+    mean_pressure_hpa: float = field(default=1005.0, metadata={"min": 300.0, "max": 1200.0, "units": "hPa"})
+    mean_wind_m_s: float = field(default=3.0, metadata={"min": 0.0, "units": "m/s"})
+    cloudiness: float = field(default=0.3, metadata={"min": 0.0, "max": 1.0})
+    #: Mean number of rain events per day.
+    rain_events_per_day: float = field(default=1.0, metadata={"min": 0.0})
+    #: Time acceleration of the weather (1 = real time).
+    time_scale: float = field(default=1.0, metadata={"min": 0.0})
+
+
+@dataclass(frozen=True)
+class WeatherConfig:
+    """A weather station read over Modbus RTU (serial) or Modbus TCP."""
+
+    transport: str = field(default="rtu", metadata={"choices": ("rtu", "tcp")})
+    #: Serial port / pyserial URL for RTU.
+    port: str = ""
+    host: str = ""
+    tcp_port: int = field(default=502, metadata={"min": 0, "max": 65535})
+    baudrate: int = field(default=19200, metadata={"choices": (4800, 9600, 19200, 38400, 57600, 115200)})
+    parity: str = field(default="N", metadata={"choices": ("N", "E", "O")})
+    unit_id: int = field(default=1, metadata={"min": 0, "max": 247})
+    model: str = "WXT536"
+    #: Name of the register map file in configs/devices/ (without .toml).
+    register_map: str = "wxt530_registers"
+    timeout_s: float = field(default=1.0, metadata={"min": 0.01, "max": 60.0, "units": "s"})
+    reconnect: Reconnect = field(default_factory=Reconnect)
+    emulator: WeatherEmulatorConfig = field(default_factory=WeatherEmulatorConfig)
+
+
+# --- spectrometer --------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SpectrometerEmulatorConfig:
+    serial: str = "EMU-MISI-0001"
+    firmware: str = "1.0"
+    model: str = "MISI line scanner (emulated)"
+    bit_depth: int = field(default=12, metadata={"min": 8, "max": 16})
+    #: Dark level and dark noise used by the pattern scene source.
+    bias_counts: float = field(default=190.0, metadata={"min": 0.0, "units": "counts"})
+    noise_sigma_counts: float = field(default=2.5, metadata={"min": 0.0, "units": "counts"})
+    #: Lines the device may have queued on a slow link before it overruns (drops).
+    buffer_lines: int = field(default=256, metadata={"min": 1})
+
+
+@dataclass(frozen=True)
+class SpectrometerConfig:
+    """The line scanner's acquisition link (TCP; protocol in drivers/spectrometer.py)."""
+
+    host: str = ""
+    port: int = field(default=0, metadata={"min": 0, "max": 65535})
+    bands: int = field(default=70, metadata={"min": 1, "max": 4096})
+    pixels: int = field(default=800, metadata={"min": 1, "max": 65535})
+    line_period_s: float = field(default=0.05, metadata={"min": 1e-4, "max": 10.0, "units": "s"})
+    integration_s: float = field(default=0.002, metadata={"min": 1e-6, "max": 10.0, "units": "s"})
+    timeout_s: float = field(default=2.0, metadata={"min": 0.01, "max": 60.0, "units": "s"})
+    reconnect: Reconnect = field(default_factory=Reconnect)
+    emulator: SpectrometerEmulatorConfig = field(default_factory=SpectrometerEmulatorConfig)
+
+
+@dataclass(frozen=True)
+class EmulatorConfigs:
+    """Everything ``drivers.emulators.launcher.start_all`` needs."""
+
+    turntable: TurntableConfig = field(default_factory=TurntableConfig)
+    shutter: ShutterConfig = field(default_factory=ShutterConfig)
+    weather: WeatherConfig = field(default_factory=WeatherConfig)
+    weather_registers: RegisterMap | None = None
+    spectrometer: SpectrometerConfig = field(default_factory=SpectrometerConfig)

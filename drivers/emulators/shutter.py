@@ -1,0 +1,142 @@
+"""Emulated Thorlabs SC10 shutter controller on a pty (CR framing).
+
+Every command is echoed, followed by its value (queries) and the prompt
+``> ``. ``ens`` toggles the enable; the blade follows a few ms later
+(``actuation_ms``) and its state is published in the shared state for the
+spectrometer. Modes: 1 manual (blade open while enabled), 2 auto (open
+``open`` ms / shut ``shut`` ms repeatedly while enabled), 3 single (one
+open period per enable), 4 repeat (``rep`` cycles), 5 external trigger (the
+trigger input is not wired here, so the blade stays shut). The ``interlock``
+fault trips the interlock: blade shut, enable cleared, ``ens`` refused until
+the fault clears.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+from ..config import ShutterConfig
+from .pty_line import PtyLine
+from .state import SharedState
+
+_PROMPT = b"> "
+
+
+class SC10:
+    def __init__(self, cfg: ShutterConfig, state: SharedState, loop: asyncio.AbstractEventLoop):
+        self.cfg, self.state, self.loop = cfg, state, loop
+        self.enabled = False
+        self.blade_open = False
+        self.mode, self.open_ms, self.shut_ms, self.rep, self.trig = 1, 100, 100, 1, 0
+        self._cycle: asyncio.Task | None = None
+        self._blade_handle: asyncio.TimerHandle | None = None
+        state.shutter_open = False
+
+    def interlocked(self) -> bool:
+        return self.state.fault("shutter")[0] == "interlock"
+
+    def tick(self) -> None:
+        if self.interlocked() and (self.enabled or self.blade_open):
+            self._set_enabled(False)
+
+    # blade -------------------------------------------------------------------
+    def _command_blade(self, want_open: bool) -> None:
+        if self._blade_handle is not None:
+            self._blade_handle.cancel()
+        self._blade_handle = self.loop.call_later(self.cfg.emulator.actuation_ms / 1000.0, self._blade, want_open)
+
+    def _blade(self, is_open: bool) -> None:
+        self.blade_open = is_open
+        self.state.shutter_open = is_open
+
+    def _set_enabled(self, on: bool) -> None:
+        self.enabled = on
+        if self._cycle is not None:
+            self._cycle.cancel()
+            self._cycle = None
+        if not on or self.mode == 5:
+            self._command_blade(False)
+        elif self.mode == 1:
+            self._command_blade(True)
+        else:
+            cycles = {2: None, 3: 1, 4: self.rep}[self.mode]
+            self._cycle = self.loop.create_task(self._run_cycles(cycles))
+
+    async def _run_cycles(self, cycles: int | None) -> None:
+        n = 0
+        while cycles is None or n < cycles:
+            self._command_blade(True)
+            await asyncio.sleep(self.open_ms / 1000.0)
+            self._command_blade(False)
+            await asyncio.sleep(self.shut_ms / 1000.0)
+            n += 1
+        self.enabled = False
+
+    # protocol ----------------------------------------------------------------
+    def handle(self, raw: bytes) -> bytes:
+        self.tick()
+        cmd = raw.decode("ascii", "replace").strip("\n\r ")
+        out = cmd.encode("ascii", "replace") + b"\r"
+        value = self._command(cmd)
+        if value is not None:
+            out += value.encode() + b"\r"
+        return out + _PROMPT
+
+    def _command(self, cmd: str) -> str | None:
+        queries = {
+            "ens?": lambda: str(int(self.enabled)),
+            "closed?": lambda: str(int(not self.blade_open)),
+            "interlock?": lambda: str(int(self.interlocked())),
+            "id?": lambda: self.cfg.emulator.id_string,
+            "mode?": lambda: str(self.mode),
+            "open?": lambda: str(self.open_ms),
+            "shut?": lambda: str(self.shut_ms),
+            "rep?": lambda: str(self.rep),
+            "trig?": lambda: str(self.trig),
+            "serial?": lambda: self.cfg.emulator.serial,
+        }
+        if cmd in queries:
+            return queries[cmd]()
+        if cmd == "ens":
+            if not self.interlocked():
+                self._set_enabled(not self.enabled)
+            return None
+        if cmd == "":
+            return None
+        key, eq, arg = cmd.partition("=")
+        ranges = {"mode": (1, 5), "open": (0, 999999), "shut": (0, 999999), "rep": (1, 99), "trig": (0, 1)}
+        if not eq or key not in ranges:
+            return "CMD_NOT_DEFINED"
+        try:
+            n = int(arg)
+        except ValueError:
+            return "CMD_ARG_INVALID"
+        lo, hi = ranges[key]
+        if not lo <= n <= hi:
+            return "CMD_ARG_INVALID"
+        if key == "mode":
+            if self.enabled:
+                self._set_enabled(False)
+            self.mode = n
+        else:
+            setattr(self, {"open": "open_ms", "shut": "shut_ms"}.get(key, key), n)
+        return None
+
+
+def serve(cfg: ShutterConfig, seed: int = 0):
+    async def _serve(state: SharedState, announce, stop: asyncio.Event) -> None:
+        loop = asyncio.get_running_loop()
+        sc10 = SC10(cfg, state, loop)
+        line = PtyLine("shutter", b"\r", sc10.handle, state, seed, reply_end=_PROMPT)
+        line.start(loop)
+        announce(line.path)
+        try:
+            while not stop.is_set():
+                sc10.tick()
+                try:
+                    await asyncio.wait_for(stop.wait(), 0.01)
+                except TimeoutError:
+                    pass
+        finally:
+            line.close()
+    return _serve

@@ -1,0 +1,180 @@
+"""Emulated line scanner on TCP 127.0.0.1, speaking the link protocol of
+:mod:`drivers.spectrometer`.
+
+Lines are clocked at the configured period on an absolute schedule (no
+drift); each line asks the scene source for counts at the turntable's TRUE
+angle and the shutter blade's state at that instant, both read from the
+emulators' shared state. If the host reads too slowly and more than
+``buffer_lines`` lines are queued, the device overruns and drops lines (the
+host sees the gap). Faults: ``frame_drop=N`` drops every N-th line,
+``corrupt`` spoils payloads (CRC mismatch), ``slow=S`` delays replies,
+``mute`` stops replies and lines, ``drop`` closes the connection.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from ..config import SpectrometerConfig
+from ..spectrometer import pack_frame, pack_reply
+from .scene_source import SceneSourceFactory, pattern_source
+from .state import SharedState
+
+
+class LineScanner:
+    def __init__(self, cfg: SpectrometerConfig, state: SharedState, seed: int, factory: SceneSourceFactory):
+        self.cfg, self.state, self.seed, self.factory = cfg, state, seed, factory
+        self.state_name = "idle"
+        self.settings: dict[str, int] | None = None
+        self.source = None
+        self.sent = self.dropped = 0
+        self.last = -1
+        self.index = 0
+        self._acq: asyncio.Task | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def handle(self, line: str) -> str:
+        words = line.split()
+        if not words:
+            return "ERR empty command"
+        cmd, args = words[0].upper(), words[1:]
+        if cmd == "IDN?":
+            e = self.cfg.emulator
+            return f"OK model={e.model.replace(' ', '_')} serial={e.serial} firmware={e.firmware}"
+        if cmd == "STATUS?":
+            return f"OK state={self.state_name} sent={self.sent} dropped={self.dropped}"
+        if cmd == "CONFIGURE":
+            if self.state_name == "running":
+                return "ERR busy: STOP first"
+            try:
+                kv = dict(a.split("=", 1) for a in args)
+                s = {k: int(kv.pop(k)) for k in ("bands", "pixels", "line_period_us", "integration_us")}
+            except (ValueError, KeyError):
+                return "ERR CONFIGURE needs bands= pixels= line_period_us= integration_us= (integers)"
+            if kv:
+                return f"ERR unknown CONFIGURE key {sorted(kv)[0]}"
+            if not (1 <= s["bands"] <= 4096 and 1 <= s["pixels"] <= 65535):
+                return "ERR bands or pixels out of range"
+            if not (100 <= s["line_period_us"] <= 10_000_000 and 1 <= s["integration_us"] <= s["line_period_us"]):
+                return "ERR need 100 <= line_period_us <= 1e7 and 1 <= integration_us <= line_period_us"
+            self.settings = s
+            self.source = self.factory(bands=s["bands"], pixels=s["pixels"], config=self.cfg, seed=self.seed)
+            self.state_name = "configured"
+            return "OK"
+        if cmd == "ARM":
+            if self.state_name not in ("configured", "armed"):
+                return f"ERR cannot ARM when {self.state_name}"
+            self.index, self.last, self.sent, self.dropped = 0, -1, 0, 0
+            self.state_name = "armed"
+            return "OK"
+        if cmd == "START":
+            if self.state_name != "armed":
+                return f"ERR cannot START when {self.state_name}"
+            self.state_name = "running"
+            self._acq = asyncio.create_task(self._acquire())
+            return "OK"
+        if cmd == "STOP":
+            await self.halt()
+            if self.state_name == "running":
+                self.state_name = "configured"
+            return f"OK last={self.last}"
+        return f"ERR unknown command {cmd}"
+
+    async def halt(self) -> None:
+        if self._acq is not None:
+            self._acq.cancel()
+            try:
+                await self._acq
+            except asyncio.CancelledError:
+                pass
+            self._acq = None
+
+    async def _acquire(self) -> None:
+        assert self.settings is not None and self.source is not None
+        period = self.settings["line_period_us"] * 1e-6
+        frame_bytes = self.settings["pixels"] * self.settings["bands"] * 2 + 40
+        t0 = time.monotonic()
+        while True:
+            i = self.index
+            due = t0 + i * period
+            delay = due - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            elif i % 32 == 0:
+                await asyncio.sleep(0)  # behind schedule: still let commands in
+            self.index += 1
+            kind, param = self.state.fault("spectrometer")
+            w = self.writer
+            if kind == "mute" or w is None or w.is_closing():
+                self.dropped += 1
+                continue
+            if kind == "frame_drop" and param >= 1 and i % int(param) == int(param) - 1:
+                self.dropped += 1
+                continue
+            if w.transport.get_write_buffer_size() > self.cfg.emulator.buffer_lines * frame_bytes:
+                self.dropped += 1  # overrun: the host is not keeping up
+                continue
+            shutter_open = self.state.shutter_open
+            counts = self.source.line(i, self.state.true_angle_deg(due), time.time(), shutter_open)
+            frame = pack_frame(i, i * period, not shutter_open, counts)
+            if kind == "corrupt":
+                b = bytearray(frame)
+                b[-1] ^= 0xFF
+                frame = bytes(b)
+            w.write(frame)
+            self.sent += 1
+            self.last = i
+            if w.transport.get_write_buffer_size() > 4 * frame_bytes:
+                try:
+                    await asyncio.wait_for(w.drain(), period)
+                except (TimeoutError, ConnectionError):
+                    pass
+
+
+def serve(cfg: SpectrometerConfig, seed: int = 0, scene_source_factory: SceneSourceFactory | None = None):
+    async def _serve(state: SharedState, announce, stop: asyncio.Event) -> None:
+        scanner = LineScanner(cfg, state, seed, scene_source_factory or pattern_source)
+
+        async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            if scanner.writer is not None and not scanner.writer.is_closing():
+                scanner.writer.close()  # one host at a time: the newest wins
+            scanner.writer = writer
+            try:
+                while True:
+                    if state.fault("spectrometer")[0] == "drop":
+                        break
+                    try:
+                        raw = await asyncio.wait_for(reader.readline(), 0.05)
+                    except TimeoutError:
+                        continue
+                    if not raw:
+                        break
+                    kind, param = state.fault("spectrometer")
+                    if kind == "drop":
+                        break
+                    if kind == "mute":
+                        continue
+                    reply = await scanner.handle(raw.decode("ascii", "replace").strip())
+                    if kind == "slow":
+                        await asyncio.sleep(param)
+                    writer.write(pack_reply(reply))
+                    await writer.drain()
+            except (ConnectionError, ValueError):
+                pass
+            finally:
+                if scanner.writer is writer:
+                    await scanner.halt()
+                    if scanner.state_name == "running":
+                        scanner.state_name = "configured"
+                    scanner.writer = None
+                writer.close()
+
+        server = await asyncio.start_server(client, "127.0.0.1", cfg.port or 0, limit=1 << 16)
+        announce(f"127.0.0.1:{server.sockets[0].getsockname()[1]}")
+        try:
+            await stop.wait()
+        finally:
+            await scanner.halt()
+            server.close()
+    return _serve

@@ -1,0 +1,169 @@
+"""Emulated weather station: a pymodbus server on Modbus TCP (127.0.0.1) and
+Modbus RTU on a pty, both answering from the same register map and the
+:class:`~drivers.emulators.weather_model.WeatherModel`.
+
+Register values are computed at each request from the map (quantity,
+statistic, type, scale), so an independent master (``mbpoll``) and our
+driver read the same numbers. The RTU side is a pair of ptys joined by a
+relay thread (like ``socat``): pymodbus's serial server opens one slave, the
+client opens the other (the path we announce).
+
+Faults: ``exception=N`` answers with Modbus exception code N; ``slow=S``
+answers S seconds late; ``invalid`` fills every register with the station's
+invalid marker; ``mute`` sends nothing; ``corrupt`` spoils the frame (a bad
+CRC on RTU, a wrong MBAP length on TCP); ``drop`` closes TCP connections as
+they come (and is silence on the serial line).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import select
+import struct
+import threading
+import time
+import tty
+
+from pymodbus.constants import ExcCodes
+from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from ..config import Register, RegisterMap, WeatherConfig
+from .state import SharedState
+from .weather_model import WeatherModel
+
+
+def encode(reg: Register, value: float | None) -> list[int]:
+    """The raw registers for *value* (None -> the invalid marker)."""
+    if reg.type == "float32":
+        if value is None:
+            raw = reg.invalid & 0xFFFFFFFF
+        else:
+            raw = struct.unpack(">I", struct.pack(">f", value))[0]
+        words = [raw >> 16, raw & 0xFFFF]
+        return words if reg.word_order == "big" else words[::-1]
+    if value is None:
+        return [reg.invalid & 0xFFFF]
+    n = round(value * reg.scale)
+    if reg.type == "int16":
+        return [max(-32762, min(32762, n)) & 0xFFFF]
+    return [max(0, min(65530, n))]
+
+
+class RegisterBank:
+    """Fills the requested registers from the weather model, applying the fault."""
+
+    def __init__(self, regmap: RegisterMap, cfg: WeatherConfig, state: SharedState, seed: int):
+        self.regmap, self.state = regmap, state
+        self.t_start = time.time()
+        self.scale = cfg.emulator.time_scale
+        self.model = WeatherModel(cfg.emulator, seed, self.t_start)
+        self.device_word = int(cfg.model[-1]) if cfg.model[-1:].isdigit() else 0
+        self.by_table: dict[int, list[Register]] = {4: [], 3: []}
+        for r in regmap.registers:
+            self.by_table[4 if r.table == "input" else 3].append(r)
+        self.size = max(r.address + r.count for r in regmap.registers) + 2
+
+    def weather_time(self) -> float:
+        return self.t_start + (time.time() - self.t_start) * self.scale
+
+    def _value(self, reg: Register, t: float) -> float | None:
+        if reg.quantity == "device_id":
+            return float(self.device_word * 256 + 86)
+        return self.model.statistic(reg.quantity, reg.statistic, t)
+
+    async def action(self, function_code, start_address, address, count, registers, set_values):
+        kind, param = self.state.fault("weather")
+        if kind == "slow":
+            await asyncio.sleep(param)
+        if kind == "exception":
+            return ExcCodes(int(param))
+        if function_code not in self.by_table:
+            return None
+        t = self.weather_time()
+        for reg in self.by_table[function_code]:
+            if reg.address + reg.count <= address or reg.address >= address + count:
+                continue
+            words = encode(reg, None if kind == "invalid" else self._value(reg, t))
+            for k, w in enumerate(words):
+                registers[reg.address + k - start_address] = w
+        return None
+
+    def trace_packet(self, sending: bool, data: bytes) -> bytes:
+        if not sending:
+            return data
+        kind, _ = self.state.fault("weather")
+        if kind in ("mute", "drop"):
+            return b""
+        if kind == "corrupt" and data:
+            b = bytearray(data)
+            b[-1] ^= 0x5A
+            return bytes(b)
+        return data
+
+    def trace_packet_tcp(self, sending: bool, data: bytes) -> bytes:
+        data = self.trace_packet(sending, data)
+        if sending and data and self.state.fault("weather")[0] == "corrupt":
+            b = bytearray(data)
+            b[-1] ^= 0x5A  # undo the RTU-style flip: TCP has no CRC, spoil the MBAP length instead
+            b[4:6] = struct.pack(">H", max(0, len(b) - 6 - 1))
+            return bytes(b)
+        return data
+
+
+def _relay(a: int, b: int, stop: threading.Event) -> None:
+    """Copy bytes both ways between two pty masters (a null-modem cable)."""
+    while not stop.is_set():
+        r, _, _ = select.select([a, b], [], [], 0.1)
+        for src in r:
+            try:
+                data = os.read(src, 4096)
+                os.write(b if src == a else a, data)
+            except OSError:
+                pass
+
+
+def serve(cfg: WeatherConfig, regmap: RegisterMap, seed: int = 0):
+    async def _serve(state: SharedState, announce, stop: asyncio.Event) -> None:
+        bank = RegisterBank(regmap, cfg, state, seed)
+        blank = [SimData(0, count=16, values=False, datatype=DataType.BITS)]
+        regs = [SimData(0, count=bank.size, values=0, datatype=DataType.REGISTERS)]
+
+        def device() -> SimDevice:
+            return SimDevice(id=cfg.unit_id, simdata=(list(blank), list(blank), list(regs), list(regs)),
+                             action=bank.action)
+
+        tcp = ModbusTcpServer(device(), address=("127.0.0.1", 0), trace_packet=bank.trace_packet_tcp)
+        await tcp.serve_forever(background=True)
+        port = tcp.transport.sockets[0].getsockname()[1]
+
+        # Two ptys and a relay: pymodbus opens one slave, the client the other.
+        ma, sa = os.openpty()
+        mb, sb = os.openpty()
+        for fd in (sa, sb):
+            tty.setraw(fd)
+        relay_stop = threading.Event()
+        relay = threading.Thread(target=_relay, args=(ma, mb, relay_stop), daemon=True)
+        relay.start()
+        rtu = ModbusSerialServer(device(), port=os.ttyname(sb), baudrate=cfg.baudrate, parity=cfg.parity,
+                                 trace_packet=bank.trace_packet)
+        await rtu.serve_forever(background=True)
+        announce({"tcp": f"127.0.0.1:{port}", "rtu": os.ttyname(sa)})
+        try:
+            while not stop.is_set():
+                if state.fault("weather")[0] == "drop":
+                    for conn in list(tcp.active_connections.values()):
+                        conn.close()
+                try:
+                    await asyncio.wait_for(stop.wait(), 0.02)
+                except TimeoutError:
+                    pass
+        finally:
+            await tcp.shutdown()
+            await rtu.shutdown()
+            relay_stop.set()
+            relay.join(1.0)
+            for fd in (ma, sa, mb, sb):
+                os.close(fd)
+    return _serve

@@ -1,0 +1,392 @@
+"""The effect library: what a truth can hold that the model was not told, as bounded forward operators.
+
+Every effect has one name shared by the truth profiles (``configs/truth``), the
+emulated truth world that injects it and the closed loop that looks for it
+(``validation.attribution``), an :class:`EffectSpec` with its parameters'
+neutral values (applying them changes nothing), physical bounds and units, and
+a deterministic forward operator reached through :func:`apply`.
+
+Where an operator acts (``EffectSpec.stage``):
+
+* ``"counts"``: on raw counts, knowing the shutter and the bias: ``stray_light``
+  (open lines only), ``dark_drift``, ``gain``, ``noise``. Only ``domain="counts"``.
+* ``"radiance"``: on the scene signal, linearly: ``psf``, ``defocus``,
+  ``band_shift``, ``pose_lag``, ``material_scale``, ``specular``. In the counts
+  domain the signal is ``counts - bias`` (the bias is added back); in the
+  radiance domain it is the cube itself. Only open-shutter lines carry a scene,
+  so these act on the open block (first to last open line) and leave the dark
+  lines alone; blur and shift reflect at that block's ends, not into the dark.
+  Parameters with radiance units are converted with ``ctx.gain`` in counts.
+* ``"scene"``: a change of the scene or its geometry that needs a re-render:
+  ``sun_azimuth`` (applied through a linearisation, a derivative cube made from
+  re-renders by :func:`linearise`) and ``missing_object`` (its operator is a
+  stand-in, a grey disk occluding the scene, for a truth world that cannot add
+  the object itself; the loop localises such objects rather than fitting them).
+
+Spectral shapes of the counts-stage effects are smooth in wavelength: a level
+and Legendre coefficients ``_p1``/``_p2`` over the band range (stray light and
+electronics drift are broadband; a band-to-band pattern is not one of them and
+is left for the loop to report as unexplained).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import special
+from scipy.interpolate import CubicSpline
+from scipy.ndimage import correlate1d
+
+from sim.sensor import correlated_noise
+
+STAGES = ("scene", "radiance", "counts")
+DOMAINS = ("counts", "radiance")
+
+
+@dataclass(frozen=True)
+class EffectSpec:
+    """An effect's parameters: neutral values, physical bounds ``(lo, hi)`` and units; where it acts."""
+
+    name: str
+    params: dict
+    bounds: dict
+    stage: str
+    units: dict = field(default_factory=dict)
+    description: str = ""
+    #: Does the operator change the noise a cube already carries (anything but a pure addition)?
+    reshapes_noise: bool = True
+    #: Non-numeric parameters (e.g. which material) that select rather than tune.
+    selectors: tuple = ()
+
+
+@dataclass
+class Context:
+    """What the operators need besides the cube. Arrays span every line, dark ones included."""
+
+    shutter_closed: np.ndarray                 #: (lines,) bool
+    bias: np.ndarray                           #: (bands,) or (lines, bands) [counts], declared
+    gain: np.ndarray                           #: (bands,) [W m-2 sr-1 um-1 per count], declared
+    wavelength_nm: np.ndarray                  #: (bands,) band centres [nm]
+    line_rate_hz: float = 20.0                 #: [Hz]
+    material: np.ndarray | None = None         #: (lines, samples) int material index, < 0 none
+    material_names: tuple = ()                 #: name of each material index
+    lobe: np.ndarray | None = None             #: (lines, samples) specular lobe geometry factor [0..1]
+    lobe_spectrum: np.ndarray | None = None    #: (bands,) relative spectrum of the lobe, default flat
+    noise_covariance: np.ndarray | None = None  #: (bands, bands) [counts^2], declared band covariance
+    range_m: np.ndarray | None = None          #: (lines, samples) [m], for diagnostics
+    #: effect name -> derivative cube d(cube)/d(parameter), for scene effects applied by linearisation
+    linearisation: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.shutter_closed = np.asarray(self.shutter_closed, bool)
+        self.gain = np.asarray(self.gain, float)
+        self.bias = np.asarray(self.bias, float)
+        self.wavelength_nm = np.asarray(self.wavelength_nm, float)
+        bands = len(self.wavelength_nm)
+        if self.gain.shape != (bands,):
+            raise ValueError(f"gain: shape {self.gain.shape} is not ({bands},)")
+        if self.bias.shape[-1:] != (bands,) or self.bias.ndim > 2:
+            raise ValueError(f"bias: shape {self.bias.shape} is neither ({bands},) nor (lines, {bands})")
+
+    @property
+    def open_lines(self) -> slice:
+        """The open block: first to last open-shutter line."""
+        idx = np.flatnonzero(~self.shutter_closed)
+        if len(idx) == 0:
+            raise ValueError("shutter_closed: no open-shutter lines")
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+
+    def bias_cube(self, lines: int) -> np.ndarray:
+        """Bias broadcastable to a ``(lines, samples, bands)`` cube."""
+        if self.bias.ndim == 2:
+            if self.bias.shape[0] != lines:
+                raise ValueError(f"bias: {self.bias.shape[0]} lines for a cube of {lines}")
+            return self.bias[:, None, :]
+        return self.bias[None, None, :]
+
+    def material_index(self, material) -> int:
+        if isinstance(material, str):
+            if material not in self.material_names:
+                raise ValueError(f"material: {material!r} is not one of {list(self.material_names)}")
+            return self.material_names.index(material)
+        return int(material)
+
+
+def _spectral(keys: str, lo: float, hi: float, slope: float) -> tuple[dict, dict]:
+    params, bounds = {}, {}
+    for k in keys.split():
+        params.update({k: 0.0, f"{k}_p1": 0.0, f"{k}_p2": 0.0})
+        bounds.update({k: (lo, hi), f"{k}_p1": (-slope, slope), f"{k}_p2": (-slope, slope)})
+    return params, bounds
+
+
+_sl_p, _sl_b = _spectral("counts", 0.0, 500.0, 200.0)
+_dd_p, _dd_b = _spectral("start end", -200.0, 200.0, 100.0)
+_g_p, _g_b = _spectral("error", -0.5, 1.0, 0.5)
+
+EFFECTS: dict[str, EffectSpec] = {s.name: s for s in (
+    EffectSpec("stray_light", _sl_p, _sl_b, "counts", {"counts": "counts"},
+               "additive counts while the shutter is open (level and Legendre shape over the bands)",
+               reshapes_noise=False),
+    EffectSpec("dark_drift", _dd_p, _dd_b, "counts", {"start": "counts", "end": "counts"},
+               "bias offset at the centre of the start and the end dark region, linear in line between",
+               reshapes_noise=False),
+    EffectSpec("gain", _g_p, _g_b, "counts", {"error": "fraction"},
+               "per-band gain error: signal above bias times (1 + error)"),
+    EffectSpec("psf", {"sigma_px": 0.0}, {"sigma_px": (0.0, 3.0)}, "radiance", {"sigma_px": "px"},
+               "optics wider than declared: extra isotropic Gaussian blur"),
+    EffectSpec("defocus", {"sigma_px": 0.0, "onset": 0.5}, {"sigma_px": (0.0, 4.0), "onset": (0.0, 0.9)},
+               "radiance", {"sigma_px": "px at the last sample", "onset": "fraction of the line"},
+               "blur growing toward the near field: sigma(s) = sigma_px * max(0, s/(S-1) - onset) / (1 - onset)"),
+    EffectSpec("band_shift", {"d_lambda_nm": 0.0}, {"d_lambda_nm": (-10.0, 10.0)}, "radiance",
+               {"d_lambda_nm": "nm"}, "band centres off by d_lambda: L(lambda + d) ~ L + d dL/dlambda"),
+    EffectSpec("noise", {"scale": 1.0}, {"scale": (1.0, 4.0)}, "counts", {"scale": "x declared sigma"},
+               "band covariance scale^2 times the declared one (adds the difference; needs rng)"),
+    EffectSpec("pose_lag", {"dt_s": 0.0}, {"dt_s": (-1.0, 1.0)}, "radiance", {"dt_s": "s"},
+               "logged angle lags the true one by dt: line i shows the model's line i + dt * line_rate"),
+    EffectSpec("sun_azimuth", {"d_phi_deg": 0.0}, {"d_phi_deg": (-30.0, 30.0)}, "scene", {"d_phi_deg": "deg"},
+               "scene north off by d_phi: needs re-renders (applied through ctx.linearisation)",
+               reshapes_noise=False),
+    EffectSpec("missing_object", {"line_frac": 0.5, "sample_frac": 0.5, "radius_px": 0.0, "radiance": 0.0},
+               {"line_frac": (0.0, 1.0), "sample_frac": (0.0, 1.0), "radius_px": (0.0, 200.0),
+                "radiance": (0.0, 1000.0)}, "scene",
+               {"line_frac": "fraction of the open lines", "sample_frac": "fraction of the samples",
+                "radius_px": "px", "radiance": "W m-2 sr-1 um-1"},
+               "an object absent from the model: stand-in grey disk occluding the scene"),
+    EffectSpec("material_scale", {"material": "", "factor": 1.0}, {"factor": (0.25, 4.0)}, "radiance",
+               {"factor": "x library curve"}, "one material brighter or darker than its library curve",
+               selectors=("material",)),
+    EffectSpec("specular", {"amplitude": 0.0}, {"amplitude": (0.0, 1000.0)}, "radiance",
+               {"amplitude": "W m-2 sr-1 um-1 per unit lobe"},
+               "a specular lobe the model lacks: amplitude * lobe image * lobe spectrum",
+               reshapes_noise=False),
+)}
+
+#: The order in which several effects are applied: the scene, then the optics, then the electronics.
+ORDER = ("sun_azimuth", "missing_object", "material_scale", "specular", "band_shift", "psf", "defocus",
+         "pose_lag", "gain", "stray_light", "dark_drift", "noise")
+
+
+def check_params(name: str, params: Mapping) -> dict:
+    """The effect's full parameter set: ``params`` over the neutral values, keys and bounds checked."""
+    if name not in EFFECTS:
+        raise ValueError(f"effect: {name!r} is not one of {', '.join(EFFECTS)}")
+    spec = EFFECTS[name]
+    unknown = sorted(set(params) - set(spec.params))
+    if unknown:
+        raise ValueError(f"params: {name} has no parameter {unknown[0]!r} (known: {', '.join(spec.params)})")
+    full = {**spec.params, **params}
+    for k, (lo, hi) in spec.bounds.items():
+        v = full[k]
+        if not np.isfinite(v) or not lo <= v <= hi:
+            raise ValueError(f"params: {name}.{k} = {v!r} is outside [{lo}, {hi}] {spec.units.get(k, '')}".rstrip())
+    return full
+
+
+def spectral_values(params: Mapping, key: str, wavelength_nm) -> np.ndarray:
+    """Per-band values ``(bands,)`` of a smooth spectral parameter: level + p1 P1(x) + p2 P2(x), x in [-1, 1]."""
+    w = np.asarray(wavelength_nm, float)
+    span = w.max() - w.min()
+    x = (2.0 * (w - w.min()) / span - 1.0) if span > 0 else np.zeros_like(w)
+    return params[key] + params.get(f"{key}_p1", 0.0) * x + params.get(f"{key}_p2", 0.0) * 0.5 * (3 * x * x - 1)
+
+
+# --- operators -------------------------------------------------------------------------------------------------
+
+
+def heat_kernel(sigma_px: float) -> np.ndarray:
+    """Lindeberg's discrete Gaussian ``exp(-t) I_n(t)``, ``t = sigma^2``: variance exactly ``sigma^2``.
+
+    Unlike a sampled Gaussian it is smooth in ``t`` down to ``t = 0`` (a delta),
+    so a fitted width near zero has a gradient.
+    """
+    t = float(sigma_px) ** 2
+    half = int(np.ceil(4.0 * np.sqrt(t))) + 1
+    k = special.ive(np.abs(np.arange(-half, half + 1)), t)
+    return k / k.sum()
+
+
+def blur(signal: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Isotropic discrete-Gaussian blur over lines and samples, edges reflected."""
+    if sigma_px <= 0:
+        return signal
+    k = heat_kernel(sigma_px)
+    return correlate1d(correlate1d(signal, k, axis=0, mode="reflect"), k, axis=1, mode="reflect")
+
+
+def _psf(x, p, ctx, sl):
+    return blur(x, p["sigma_px"])
+
+
+def _defocus(x, p, ctx, sl):
+    s0, onset = p["sigma_px"], p["onset"]
+    samples = x.shape[1]
+    if s0 <= 0:
+        return x
+    frac = np.arange(samples) / max(samples - 1, 1)
+    t = (s0 * np.clip((frac - onset) / (1.0 - onset), 0.0, None)) ** 2  # variance per sample
+    levels = np.linspace(0.0, s0 * s0, 7)
+    out = np.empty_like(x)
+    k = np.clip(np.searchsorted(levels, t, side="right") - 1, 0, len(levels) - 2)
+    w = ((t - levels[k]) / (levels[k + 1] - levels[k]))[None, :, None]
+    lo = x
+    for i in range(len(levels) - 1):
+        # Blurs compose (t adds), so each level is one more small step from the last.
+        hi = blur(lo, np.sqrt(levels[i + 1] - levels[i]))
+        cols = k == i
+        if cols.any():
+            out[:, cols] = (1 - w[:, cols]) * lo[:, cols] + w[:, cols] * hi[:, cols]
+        lo = hi
+    return out
+
+
+def _band_shift(x, p, ctx, sl, to_rad, from_rad):
+    rad = to_rad(x)
+    return from_rad(rad + p["d_lambda_nm"] * np.gradient(rad, ctx.wavelength_nm, axis=2))
+
+
+def _pose_lag(x, p, ctx, sl):
+    d = p["dt_s"] * ctx.line_rate_hz
+    if d == 0 or x.shape[0] < 2:
+        return x
+    n = x.shape[0]
+    return CubicSpline(np.arange(n), x, axis=0)(np.clip(np.arange(n) + d, 0, n - 1))
+
+
+def _material_scale(x, p, ctx, sl):
+    if ctx.material is None:
+        raise ValueError("material_scale: the context has no material image")
+    m = ctx.material[sl] == ctx.material_index(p["material"])
+    out = x.copy()
+    out[m] *= p["factor"]
+    return out
+
+
+def _specular(x, p, ctx, sl, to_rad, from_rad):
+    if ctx.lobe is None:
+        raise ValueError("specular: the context has no lobe image")
+    spec = np.ones(x.shape[2]) if ctx.lobe_spectrum is None else np.asarray(ctx.lobe_spectrum, float)
+    return x + from_rad(p["amplitude"] * ctx.lobe[sl][:, :, None] * spec)
+
+
+def _missing_object(x, p, ctx, sl, to_rad, from_rad):
+    if p["radius_px"] <= 0:
+        return x
+    lines, samples = x.shape[:2]
+    cl, cs = p["line_frac"] * (lines - 1), p["sample_frac"] * (samples - 1)
+    dist = np.hypot(np.arange(lines)[:, None] - cl, np.arange(samples)[None, :] - cs)
+    cover = np.clip(p["radius_px"] + 0.5 - dist, 0.0, 1.0)[:, :, None]  # pixel coverage of the disk's edge
+    obj = from_rad(np.full(x.shape[2], p["radiance"]))
+    return (1 - cover) * x + cover * obj
+
+
+def _sun_azimuth(x, p, ctx, sl):
+    d = ctx.linearisation.get("sun_azimuth")
+    if d is None:
+        raise ValueError("sun_azimuth: needs a re-render; put linearise('sun_azimuth', ...) in ctx.linearisation")
+    return x + p["d_phi_deg"] * d[sl]
+
+
+_SIGNAL_OPS = {"psf": _psf, "defocus": _defocus, "pose_lag": _pose_lag, "material_scale": _material_scale,
+               "sun_azimuth": _sun_azimuth}
+_RADIANCE_OPS = {"band_shift": _band_shift, "specular": _specular, "missing_object": _missing_object}
+
+
+def _open_lines(ctx: Context) -> np.ndarray:
+    return ~ctx.shutter_closed
+
+
+def _dark_centres(ctx: Context) -> tuple[float, float]:
+    closed = ctx.shutter_closed
+    open_ = np.flatnonzero(~closed)
+    start = np.flatnonzero(closed[: open_[0]]) if len(open_) else np.array([])
+    end = open_[-1] + 1 + np.flatnonzero(closed[open_[-1] + 1:]) if len(open_) else np.array([])
+    if len(start) == 0 or len(end) == 0:
+        raise ValueError("dark_drift: needs dark lines at both the start and the end of the scan")
+    return float(start.mean()), float(end.mean())
+
+
+def apply(name: str, params: Mapping, cube: np.ndarray, ctx: Context, *, domain: str = "counts",
+          rng: np.random.Generator | None = None) -> np.ndarray:
+    """The cube ``(lines, samples, bands)`` with effect ``name`` at ``params`` applied (a new float64 array).
+
+    ``domain``: ``"counts"`` (raw counts with the bias) or ``"radiance"``.
+    Deterministic in ``params``; only ``noise`` draws, from ``rng``.
+    """
+    p = check_params(name, params)
+    if domain not in DOMAINS:
+        raise ValueError(f"domain: {domain!r} is not one of {DOMAINS}")
+    spec = EFFECTS[name]
+    cube = np.asarray(cube, np.float64)
+    if cube.ndim != 3 or cube.shape[0] != len(ctx.shutter_closed) or cube.shape[2] != len(ctx.wavelength_nm):
+        raise ValueError(f"cube: shape {cube.shape} does not match {len(ctx.shutter_closed)} lines and "
+                         f"{len(ctx.wavelength_nm)} bands of the context")
+    if spec.stage == "counts" and domain != "counts":
+        raise ValueError(f"{name}: acts on raw counts; apply it with domain='counts'")
+    if name == "stray_light":
+        out = cube.copy()
+        out[_open_lines(ctx)] += spectral_values(p, "counts", ctx.wavelength_nm)
+        return out
+    if name == "dark_drift":
+        c0, c1 = _dark_centres(ctx)
+        t = (np.arange(cube.shape[0]) - c0) / (c1 - c0)
+        a, b = spectral_values(p, "start", ctx.wavelength_nm), spectral_values(p, "end", ctx.wavelength_nm)
+        return cube + (a + t[:, None] * (b - a))[:, None, :]
+    bias = ctx.bias_cube(cube.shape[0]) if domain == "counts" else 0.0
+    if name == "gain":
+        return bias + (1.0 + spectral_values(p, "error", ctx.wavelength_nm)) * (cube - bias)
+    if name == "noise":
+        if p["scale"] == 1.0:
+            return cube.copy()
+        if rng is None or ctx.noise_covariance is None:
+            raise ValueError("noise: needs rng and ctx.noise_covariance")
+        return cube + correlated_noise(cube.shape, (p["scale"] ** 2 - 1.0) * ctx.noise_covariance, rng)
+    sl = ctx.open_lines
+    bias_open = bias[sl] if domain == "counts" else 0.0
+    signal = cube[sl] - bias_open
+    if name in _SIGNAL_OPS:
+        new = _SIGNAL_OPS[name](signal, p, ctx, sl)
+    else:
+        if domain == "counts":
+            def to_rad(c):
+                return c * ctx.gain
+
+            def from_rad(r):
+                return r / ctx.gain
+        else:
+            def to_rad(r):
+                return r
+            from_rad = to_rad
+        new = _RADIANCE_OPS[name](signal, p, ctx, sl, to_rad, from_rad)
+    out = cube.copy()
+    out[sl] = new + bias_open
+    return out
+
+
+def apply_all(effects, cube: np.ndarray, ctx: Context, *, domain: str = "counts",
+              rng: np.random.Generator | None = None) -> np.ndarray:
+    """``effects``: ``(name, params)`` pairs, applied in :data:`ORDER` (scene, optics, electronics)."""
+    effects = list(effects)
+    for name, _ in effects:
+        if name not in EFFECTS:
+            raise ValueError(f"effect: {name!r} is not one of {', '.join(EFFECTS)}")
+    out = np.asarray(cube, np.float64)
+    for name, params in sorted(effects, key=lambda e: ORDER.index(e[0])):
+        out = apply(name, params, out, ctx, domain=domain, rng=rng)
+    return out
+
+
+def linearise(name: str, rerender: Callable[[str, dict], np.ndarray], step: float) -> np.ndarray:
+    """Central-difference derivative cube of a re-rendered effect: ``(R(+step) - R(-step)) / (2 step)``.
+
+    ``rerender(name, params)`` renders the model's cube with the effect at
+    ``params``, with the same noise realisation each time, so the difference is
+    the effect alone. The result goes in ``Context.linearisation[name]``.
+    """
+    spec = EFFECTS[name]
+    (key,) = [k for k in spec.bounds]
+    plus = np.asarray(rerender(name, {key: step}), np.float64)
+    minus = np.asarray(rerender(name, {key: -step}), np.float64)
+    return (plus - minus) / (2.0 * step)

@@ -1,0 +1,295 @@
+"""Ray tracing of a built :class:`~sim.scene.build.Scene` on embreex (Embree 4).
+
+Everything is batched over numpy arrays; the only Python loops are over
+*layers* (re-casts through NULL texels and transmissive facets), each on the
+rays still going. Facets are double-sided: returned normals face the ray.
+
+embreex facts this relies on (ANCHORS, "Rendering and atmosphere"): float32
+inputs only; ``tnear`` is 0, so re-cast origins are offset along the ray;
+no masks or filter functions, so see-through texels are re-cast from the hit
+point; ``OCCLUDED`` answers -1 where nothing was hit (with ``output=1`` it is
+garbage, so it is never asked for).
+
+Shadow and sky rays use two Embree scenes: the *opaque* faces (no material
+map with NULL texels, zero transmittance), for which any hit ends the ray, and
+the *see-through* faces, walked hit by hit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+from sim.scene.build import Scene
+from sim.scene.maps import MapStack
+from sim.tracer_kernels import hit_attributes, resolve_materials
+
+#: Transmittance below which a shadow ray counts as blocked.
+SHADOW_CUTOFF = 1e-3
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Closest hits of a ray batch (n rays). Misses have ``hit`` False, t = inf, indices -1."""
+
+    hit: np.ndarray  # (n,) bool
+    t: np.ndarray  # (n,) float64 [m] along the (unit) direction
+    point: np.ndarray  # (n, 3) float64
+    normal: np.ndarray  # (n, 3) float32 geometric normal facing the ray
+    shading_normal: np.ndarray  # (n, 3) float32 bump-mapped normal facing the ray
+    material: np.ndarray  # (n,) int32 into scene.material_names
+    object: np.ndarray  # (n,) int32 into scene.object_names
+    group: np.ndarray  # (n,) int16 into scene.group_names
+    face: np.ndarray  # (n,) int32
+    uv: np.ndarray  # (n, 2) float32
+    texture_z: np.ndarray  # (n, K) float32 z-scores from texture maps, NaN where none
+
+
+def _embree(vertices, faces):
+    s = rtcore_scene.EmbreeScene()
+    TriangleMesh(s, np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.int32))
+    return s
+
+
+def _offset(points):
+    """Origin offset [m] that clears float32 rounding at these coordinates (|x| + |y| + |z| bounds |p|)."""
+    a = np.abs(points)
+    return 1e-4 + 4e-7 * (a[:, 0] + a[:, 1] + a[:, 2])
+
+
+def cosine_directions(normals: np.ndarray, n_rays: int, rng: np.random.Generator) -> np.ndarray:
+    """Cosine-weighted unit directions (n, n_rays, 3) in the hemispheres of ``normals`` (n, 3) (Malley's method)."""
+    nrm = np.asarray(normals, float)
+    nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    a = np.where(np.abs(nrm[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t = np.cross(nrm, a)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    b = np.cross(nrm, t)
+    u1, u2 = rng.random((2, len(nrm), n_rays))
+    r, phi = np.sqrt(u1), 2 * np.pi * u2
+    x, y, z = r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1 - u1))
+    return x[..., None] * t[:, None] + y[..., None] * b[:, None] + z[..., None] * nrm[:, None]
+
+
+class Tracer:
+    """Closest hits, sun visibility, sky-view factor and background samples of one scene.
+
+    ``transmittance`` (n_materials,) is each material's scalar transmittance
+    for shadow rays (0 = opaque; leaves and needles > 0), indexed like
+    ``scene.material_names``; None means every material is opaque.
+    """
+
+    def __init__(self, scene: Scene, transmittance: np.ndarray | None = None):
+        self.scene = scene
+        nm = len(scene.material_names)
+        tau = np.zeros(nm) if transmittance is None else np.asarray(transmittance, float)
+        if tau.shape != (nm,) or np.any((tau < 0) | (tau > 1)):
+            raise ValueError(f"transmittance: need {nm} values in [0, 1], one per scene material, got shape {tau.shape}")
+        self.transmittance = tau
+        V, F = scene.vertices, scene.faces
+        p0, p1, p2 = (V[F[:, k]].astype(np.float64) for k in range(3))
+        n = np.cross(p1 - p0, p2 - p0)
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        self._fn = (n / np.where(ln > 0, ln, 1)).astype(np.float32)
+        self._tangents = self._bump_frames(p0, p1, p2)
+        # See-through faces: a material map with NULL texels, or (unmapped) a transmitting material.
+        # A mapped face without NULL texels is opaque whatever its map's materials (the terrain's
+        # grass is ground, not blades); a mapped see-through face uses the table for its texels.
+        mm = scene.material_maps
+        map_see = np.array([np.any(mm.data[mm.offset[k]:mm.offset[k] + np.prod(mm.shape[k])] < 0)
+                            for k in range(len(mm.names))], bool)
+        fmm = scene.face_material_map.astype(np.int64)
+        see = np.where(fmm >= 0, map_see[np.clip(fmm, 0, None)] if len(map_see) else False,
+                       tau[scene.face_material] > 0)
+        self._full = _embree(V, F)
+        self._opaque_faces = np.flatnonzero(~see).astype(np.int32)
+        self._see_faces = np.flatnonzero(see).astype(np.int32)
+        self._opaque = _embree(V, F[self._opaque_faces]) if len(self._opaque_faces) else None
+        self._see = _embree(V, F[self._see_faces]) if len(self._see_faces) else None
+        # Sky rays stop at any non-NULL texel, so only faces with NULL texels need walking.
+        holed = (fmm >= 0) & (map_see[np.clip(fmm, 0, None)] if len(map_see) else False)
+        self._holed_faces = np.flatnonzero(holed).astype(np.int32)
+        unholed = np.flatnonzero(~holed)
+        self._holed = _embree(V, F[self._holed_faces]) if len(self._holed_faces) else None
+        self._unholed = _embree(V, F[unholed]) if len(unholed) and len(self._holed_faces) else None
+        self._uv = scene.uvs.astype(np.float32)
+        self._faces = np.ascontiguousarray(scene.faces, np.int32)
+        self._fmat = np.ascontiguousarray(scene.face_material, np.int32)
+        self._fobj = np.ascontiguousarray(scene.face_object, np.int32)
+        self._fgrp = np.ascontiguousarray(scene.face_group, np.int16)
+        self._mmap = self._packed(scene.material_maps, scene.face_material_map)
+        self._bmap = self._packed(scene.bump_maps, scene.face_bump_map)
+        self._tmap = self._packed(scene.texture_maps, scene.face_texture_map)
+        self._K = max(scene.texture_maps.max_bands, 1)
+
+    @staticmethod
+    def _packed(ms: MapStack, face_map):
+        shape = ms.shape if len(ms.shape) else np.ones((1, 3), np.int64)
+        return (np.ascontiguousarray(face_map, np.int16), np.ascontiguousarray(ms.data, np.float32),
+                np.ascontiguousarray(ms.offset if len(ms.offset) else np.zeros(1, np.int64)),
+                np.ascontiguousarray(shape), np.ascontiguousarray(ms.repeat if len(ms.repeat) else np.ones((1, 2))),
+                np.ascontiguousarray(ms.tile if len(ms.tile) else np.zeros(1, bool)),
+                np.ascontiguousarray(ms.strength if len(ms.strength) else np.zeros(1)))
+
+    def _bump_frames(self, p0, p1, p2):
+        s = self.scene
+        T = np.zeros((len(s.faces), 2, 3), np.float32)
+        fb = np.flatnonzero(s.face_bump_map >= 0)
+        if len(fb):
+            F = s.faces[fb]
+            uv0, uv1, uv2 = (s.uvs[F[:, k]].astype(np.float64) for k in range(3))
+            e1, e2 = p1[fb] - p0[fb], p2[fb] - p0[fb]
+            d1, d2 = uv1 - uv0, uv2 - uv0
+            det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+            det = np.where(np.abs(det) > 1e-20, det, np.inf)[:, None]
+            for k, t in enumerate(((e1 * d2[:, 1:] - e2 * d1[:, 1:]) / det, (e2 * d1[:, :1] - e1 * d2[:, :1]) / det)):
+                ln = np.linalg.norm(t, axis=1, keepdims=True)
+                T[fb, k] = t / np.where(ln > 0, ln, 1)
+        return T
+
+    # -- closest hits -------------------------------------------------------
+    def _materials_at(self, face, bu, bv):
+        """Material index per hit face (material maps applied: -1 = NULL) and the UVs; face -1 = miss."""
+        n = len(face)
+        mat = np.empty(n, np.int32)
+        uv = np.empty((n, 2), np.float32)
+        fm, data, off, shape, rep, tile, _ = self._mmap
+        resolve_materials(np.ascontiguousarray(face, np.int32), bu, bv, self._faces, self._uv, self._fmat, fm,
+                          data, off, shape, rep, tile, mat, uv)
+        return mat, uv
+
+    def trace(self, origins: np.ndarray, directions: np.ndarray, *, max_layers: int = 16) -> Hits:
+        """Closest hits of rays (n, 3), (n, 3); unit directions expected. NULL texels are passed through."""
+        O = np.ascontiguousarray(origins, np.float32)
+        D = np.ascontiguousarray(directions, np.float32)
+        n = len(O)
+        r = self._full.run(O, D, output=1)
+        face = r["primID"]
+        t_tot = r["tfar"].astype(np.float64)
+        mat, uv = self._materials_at(face, r["u"], r["v"])
+        null = np.flatnonzero((mat < 0) & (face >= 0))
+        for layer in range(max_layers):
+            if not len(null):
+                break
+            # Re-cast the NULL hits from just beyond the hit point (tnear is 0).
+            P = O[null].astype(np.float64) + t_tot[null, None] * D[null]
+            eps = _offset(P)
+            Dn = D[null]
+            r = self._full.run((P + eps[:, None] * Dn).astype(np.float32), Dn, output=1)
+            f = r["primID"]
+            m, u = self._materials_at(f, r["u"], r["v"])
+            face[null], mat[null], uv[null] = f, m, u
+            t_tot[null] += eps + r["tfar"]
+            still = (m < 0) & (f >= 0)
+            if layer == max_layers - 1:
+                face[null[still]] = -1
+            null = null[still]
+        return self._hits(O, D, face, t_tot, mat, uv)
+
+    def _hits(self, O, D, face, t, mat, uv):
+        n = len(face)
+        hit = face >= 0
+        t = np.where(hit, t, np.inf)
+        P = O + np.where(hit, t, 0.0)[:, None] * D
+        normal, shading = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+        obj, grp = np.empty(n, np.int32), np.empty(n, np.int16)
+        tz = np.empty((n, self._K), np.float32)
+        bm, bd, bo, bs, br, bt, bst = self._bmap
+        tm, td, to, ts, trp, tt, _ = self._tmap
+        hit_attributes(face, D, uv, self._fn, self._tangents, self._fobj, self._fgrp, bm, bd, bo, bs, br, bt, bst,
+                       tm, td, to, ts, trp, tt, normal, shading, obj, grp, tz)
+        return Hits(hit=hit, t=t, point=P, normal=normal, shading_normal=shading, material=mat, object=obj,
+                    group=grp, face=face, uv=uv, texture_z=tz)
+
+    # -- shadow and sky rays ------------------------------------------------
+    def _pass_fraction(self, O, D, factor: np.ndarray, max_layers: int, solid, layered, layered_faces) -> np.ndarray:
+        """Fraction (n,) of each ray that gets out of the scene.
+
+        One any-hit query on the whole scene settles most rays (they escape);
+        the occluded ones are 0 if a ``solid`` face is in the way, else walked
+        hit by hit through the ``layered`` faces, multiplying ``factor`` (per
+        material; NULL texels pass with 1) until below SHADOW_CUTOFF.
+        """
+        out = np.ones(len(O))
+        if not len(O):
+            return out
+        todo = np.flatnonzero(self._full.run(O, D, query="OCCLUDED") != -1)
+        if layered is None:
+            out[todo] = 0.0
+            return out
+        if solid is not None and len(todo):
+            blocked = solid.run(O[todo], D[todo], query="OCCLUDED") != -1
+            out[todo[blocked]] = 0.0
+            todo = todo[~blocked]
+        Oc, Dc = O[todo], D[todo]
+        for _ in range(max_layers):
+            if not len(todo):
+                break
+            r = layered.run(Oc, Dc, output=1)
+            prim = r["primID"]
+            hit = prim >= 0
+            todo, Oc, Dc, prim = todo[hit], Oc[hit], Dc[hit], prim[hit]
+            mat, _ = self._materials_at(layered_faces[prim], r["u"][hit], r["v"][hit])
+            out[todo] *= np.where(mat < 0, 1.0, factor[np.clip(mat, 0, None)])
+            go = out[todo] > SHADOW_CUTOFF
+            out[todo[~go]] = 0.0
+            todo, Dc = todo[go], Dc[go]
+            P = Oc[go] + r["tfar"][hit][go, None] * Dc
+            Oc = (P + _offset(P)[:, None] * Dc).astype(np.float32)
+        else:
+            out[todo] = 0.0
+        return out
+
+    def _surface_origins(self, points, normals):
+        P = np.asarray(points, np.float64)
+        N = np.asarray(normals, np.float64)
+        N = N / np.linalg.norm(N, axis=1, keepdims=True)
+        return P + 4 * _offset(P)[:, None] * N, N
+
+    def sun_visibility(self, points: np.ndarray, normals: np.ndarray, sun_dir: np.ndarray, *,
+                       max_layers: int = 32) -> np.ndarray:
+        """Fraction (n,) in [0, 1] of the sun seen from surface points on the side of ``normals``.
+
+        0 where the sun is behind the facet (cos <= 0) or an opaque face blocks
+        it; otherwise the product of the transmittances of the leaves and
+        needles the shadow ray passes (NULL texels pass freely). For light
+        transmitted through a leaf itself, ask with the leaf's other normal.
+        """
+        O, N = self._surface_origins(points, normals)
+        s = np.asarray(sun_dir, float).reshape(3)
+        s = s / np.linalg.norm(s)
+        vis = np.zeros(len(O))
+        lit = np.flatnonzero(N @ s > 0)
+        if len(lit):
+            D = np.broadcast_to(s.astype(np.float32), (len(lit), 3)).copy()
+            vis[lit] = self._pass_fraction(O[lit].astype(np.float32), D, self.transmittance, max_layers,
+                                           self._opaque, self._see, self._see_faces)
+        return vis
+
+    def sky_view(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator, *,
+                 max_layers: int = 16) -> np.ndarray:
+        """Sky-view (shape) factor F (n,): the cosine-weighted fraction of the hemisphere that is open sky.
+
+        Monte Carlo with ``n_rays`` cosine-weighted rays per point; the
+        standard error is sqrt(F (1 - F) / n_rays). Any non-NULL face blocks.
+        """
+        O, N = self._surface_origins(points, normals)
+        D = cosine_directions(N, n_rays, rng).reshape(-1, 3).astype(np.float32)
+        Orep = np.repeat(O, n_rays, axis=0).astype(np.float32)
+        free = self._pass_fraction(Orep, D, np.zeros(len(self.scene.material_names)), max_layers,
+                                   self._unholed, self._holed, self._holed_faces)
+        return free.reshape(len(O), n_rays).mean(axis=1)
+
+    def background(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, Hits]:
+        """One-bounce background samples: cosine-weighted directions (n, n_rays, 3) and their hits.
+
+        The hits (n * n_rays rays, point-major) are what radiometry needs for
+        L_b, the radiance of the surroundings in the (1 - F) term; misses are sky.
+        """
+        O, N = self._surface_origins(points, normals)
+        D = cosine_directions(N, n_rays, rng)
+        return D, self.trace(np.repeat(O, n_rays, axis=0), D.reshape(-1, 3))

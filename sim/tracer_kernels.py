@@ -1,0 +1,98 @@
+"""Per-hit attribute kernels of the tracer (numba): one fused pass over the hits.
+
+Kept apart from ``sim.tracer`` so the ray logic reads as numpy; these do the
+per-ray arithmetic (barycentric UVs, nearest-texel map lookups, normals facing
+the ray, bump perturbation) that would otherwise cost a dozen numpy passes.
+Map lookups follow :meth:`sim.scene.maps.MapStack.texel` exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _texel_index(k, u, v, offset, shape, repeat, tile):
+    rows, cols, nb = shape[k, 0], shape[k, 1], shape[k, 2]
+    s = u * repeat[k, 0]
+    t = v * repeat[k, 1]
+    if tile[k]:
+        s -= np.floor(s)
+        t -= np.floor(t)
+    else:
+        s = min(max(s, 0.0), 1.0)
+        t = min(max(t, 0.0), 1.0)
+    col = min(int(s * cols), cols - 1)
+    row = min(int((1.0 - t) * rows), rows - 1)
+    return offset[k] + (row * cols + col) * nb, nb
+
+
+@njit(cache=True)
+def resolve_materials(prim, bu, bv, faces, uvs, face_material, face_mmap, mdata, moff, mshape, mrep, mtile,
+                      mat_out, uv_out):
+    """Material (map applied, -1 = NULL) and UV of each hit; prim < 0 gives material -1, uv 0."""
+    for i in range(prim.shape[0]):
+        f = prim[i]
+        if f < 0:
+            mat_out[i] = -1
+            uv_out[i, 0] = 0.0
+            uv_out[i, 1] = 0.0
+            continue
+        w1, w2 = bu[i], bv[i]
+        w0 = 1.0 - w1 - w2
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        u = w0 * uvs[a, 0] + w1 * uvs[b, 0] + w2 * uvs[c, 0]
+        v = w0 * uvs[a, 1] + w1 * uvs[b, 1] + w2 * uvs[c, 1]
+        uv_out[i, 0] = u
+        uv_out[i, 1] = v
+        k = face_mmap[f]
+        if k >= 0:
+            j, nb = _texel_index(k, u, v, moff, mshape, mrep, mtile)
+            mat_out[i] = int(mdata[j])
+        else:
+            mat_out[i] = face_material[f]
+
+
+@njit(cache=True)
+def hit_attributes(face, D, uv, fn, tangents, face_object, face_group, face_bmap, bdata, boff, bshape, brep, btile,
+                   bstrength, face_tmap, tdata, toff, tshape, trep, ttile,
+                   normal_out, shading_out, obj_out, group_out, tz_out):
+    """Normals facing the ray (geometric and bump-mapped), object, group, texture z-scores."""
+    K = tz_out.shape[1]
+    for i in range(face.shape[0]):
+        f = face[i]
+        if f < 0:
+            for q in range(3):
+                normal_out[i, q] = 0.0
+                shading_out[i, q] = 0.0
+            obj_out[i] = -1
+            group_out[i] = -1
+            for b in range(K):
+                tz_out[i, b] = np.nan
+            continue
+        nx, ny, nz = fn[f, 0], fn[f, 1], fn[f, 2]
+        sgn = -1.0 if nx * D[i, 0] + ny * D[i, 1] + nz * D[i, 2] > 0 else 1.0
+        sx, sy, sz = nx, ny, nz
+        k = face_bmap[f]
+        if k >= 0:
+            j, nb = _texel_index(k, uv[i, 0], uv[i, 1], boff, bshape, brep, btile)
+            gu = bstrength[k] * bdata[j]
+            gv = bstrength[k] * bdata[j + 1]
+            sx -= gu * tangents[f, 0, 0] + gv * tangents[f, 1, 0]
+            sy -= gu * tangents[f, 0, 1] + gv * tangents[f, 1, 1]
+            sz -= gu * tangents[f, 0, 2] + gv * tangents[f, 1, 2]
+            ln = np.sqrt(sx * sx + sy * sy + sz * sz)
+            sx, sy, sz = sx / ln, sy / ln, sz / ln
+        normal_out[i, 0], normal_out[i, 1], normal_out[i, 2] = sgn * nx, sgn * ny, sgn * nz
+        shading_out[i, 0], shading_out[i, 1], shading_out[i, 2] = sgn * sx, sgn * sy, sgn * sz
+        obj_out[i] = face_object[f]
+        group_out[i] = face_group[f]
+        k = face_tmap[f]
+        if k >= 0:
+            j, nb = _texel_index(k, uv[i, 0], uv[i, 1], toff, tshape, trep, ttile)
+            for b in range(K):
+                tz_out[i, b] = tdata[j + b] if b < nb else np.nan
+        else:
+            for b in range(K):
+                tz_out[i, b] = np.nan

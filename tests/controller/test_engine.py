@@ -1,0 +1,203 @@
+"""The run engine's states, checkpoints, suspenders and outcomes, on small plans."""
+
+import asyncio
+
+import pytest
+
+from controller.engine import RunEngine, State, Suspender, call, checkpoint, spawn
+from drivers.base import DeviceTimeout
+
+
+class Hardware:
+    """What the plans below touch: a log of steps and of safe pre-plan runs."""
+
+    def __init__(self):
+        self.log: list[str] = []
+        self.safe_runs: list[bool] = []
+
+    async def safe(self, park):
+        self.safe_runs.append(park)
+
+    async def step(self, name, dt=0.0):
+        self.log.append(name)
+        await asyncio.sleep(dt)
+        return name
+
+
+def make(hw, **kw):
+    events = []
+    eng = RunEngine(hw.safe, on_event=lambda kind, **d: events.append((kind, d)), **kw)
+    return eng, events
+
+
+def two_phase_plan(hw, dt_scan=0.0, dt_prep=0.0):
+    yield checkpoint("prep")
+    a = yield call(hw.step, "prep1")
+    assert a == "prep1"
+    yield call(hw.step, "prep2", dt_prep)
+    yield checkpoint("scan", resumable=False)
+    yield call(hw.step, "scan", dt_scan)
+    yield checkpoint("park")
+    yield call(hw.step, "park")
+
+
+async def test_success_runs_steps_in_order_and_returns_to_idle():
+    hw = Hardware()
+    eng, events = make(hw)
+    out = await eng.run(two_phase_plan(hw))
+    assert out.exit_status == "success" and out.reason == ""
+    assert hw.log == ["prep1", "prep2", "scan", "park"]
+    assert [d["phase"] for k, d in events if k == "phase"] == ["prep", "scan", "park"]
+    assert eng.state == State.IDLE and hw.safe_runs == []
+
+
+async def test_rain_in_a_resumable_phase_suspends_makes_safe_and_replays_from_the_checkpoint():
+    hw = Hardware()
+    eng, events = make(hw)
+    rain = Suspender("rainRate", 0.2, units="mm/h")
+    eng.install_suspender(rain)
+
+    async def weather():
+        await asyncio.sleep(0.05)
+        rain.update({"rainRate": 3.0})
+        await asyncio.sleep(0.05)
+        assert eng.state == State.PAUSED and eng.suspended_by.startswith("rainRate 3")
+        rain.update({"rainRate": 0.0})
+
+    w = asyncio.ensure_future(weather())
+    out = await eng.run(two_phase_plan(hw, dt_prep=0.1))
+    await w
+    assert out.exit_status == "success"
+    assert hw.log == ["prep1", "prep2", "prep1", "prep2", "scan", "park"]  # the phase replayed
+    assert hw.safe_runs == [True]
+    assert out.interruptions[0]["kind"] == "suspend" and out.interruptions[0]["resumed"] is True
+    assert [k for k, _ in events].count("resume") == 1
+
+
+async def test_rain_during_the_scan_aborts_the_hour_and_makes_safe():
+    hw = Hardware()
+    eng, _ = make(hw)
+    rain = Suspender("rainRate", 0.2, units="mm/h")
+    eng.install_suspender(rain)
+    loop = asyncio.get_running_loop()
+    loop.call_later(0.05, rain.update, {"rainRate": 5.0})
+    out = await eng.run(two_phase_plan(hw, dt_scan=1.0))
+    assert out.exit_status == "abort"
+    assert "during scan" in out.reason and "not resumable" in out.reason and "rainRate 5" in out.reason
+    assert "park" not in hw.log and hw.safe_runs == [False]
+
+
+async def test_suspension_that_does_not_clear_aborts_after_max_suspend():
+    hw = Hardware()
+    eng, _ = make(hw, max_suspend_s=0.2)
+    wind = Suspender("windSpeed", 10.0, units="m/s")
+    eng.install_suspender(wind)
+    wind.update({"windSpeed": 14.0})
+    out = await eng.run(two_phase_plan(hw))
+    assert out.exit_status == "abort" and "did not clear" in out.reason and "windSpeed 14" in out.reason
+    assert hw.log == []
+
+
+def test_suspender_clears_only_after_the_hold_time_and_ignores_missing_readings():
+    t = [0.0]
+    s = Suspender("rainRate", 0.2, clear_for_s=60.0, clock=lambda: t[0])
+    s.update({"rainRate": 1.0})
+    assert s.tripped
+    s.update({"rainRate": None})
+    assert s.tripped
+    s.update({"rainRate": 0.0})
+    t[0] = 59.0
+    s.update({"rainRate": 0.0})
+    assert s.tripped
+    t[0] = 60.5
+    s.update({"rainRate": 0.0})
+    assert s.tripped is None
+
+
+async def test_device_lost_in_a_step_aborts_naming_the_device_and_error():
+    hw = Hardware()
+    eng, events = make(hw)
+
+    async def lose():
+        raise DeviceTimeout("spectrometer", "no line in 2 s")
+
+    def plan():
+        yield checkpoint("scan", resumable=False)
+        yield call(lose)
+
+    out = await eng.run(plan())
+    assert out.exit_status == "abort"
+    assert "spectrometer" in out.reason and "no line in 2 s" in out.reason and "scan" in out.reason
+    assert out.extra["device"] == "spectrometer"
+    assert ("device_lost", {"device": "spectrometer", "error": "spectrometer: no line in 2 s", "phase": "scan"}) in events
+    assert hw.safe_runs == [False]
+
+
+async def test_a_failing_background_task_interrupts_the_step_it_runs_beside():
+    hw = Hardware()
+    eng, _ = make(hw)
+
+    async def reader():
+        await asyncio.sleep(0.05)
+        raise DeviceTimeout("turntable", "no reply")
+
+    def plan():
+        yield checkpoint("scan", resumable=False)
+        yield spawn(reader)
+        yield call(hw.step, "wait", 5.0)
+
+    out = await eng.run(plan())
+    assert out.exit_status == "abort" and out.extra["device"] == "turntable"
+
+
+async def test_operator_abort_cancels_the_running_step():
+    hw = Hardware()
+    eng, _ = make(hw)
+    asyncio.get_running_loop().call_later(0.05, eng.abort, "operator abort: test")
+    out = await eng.run(two_phase_plan(hw, dt_scan=5.0))
+    assert out.exit_status == "abort" and out.reason == "operator abort: test"
+    assert hw.log == ["prep1", "prep2", "scan"] and hw.safe_runs == [False]
+    assert eng.state == State.IDLE and eng.abort() is False
+
+
+async def test_pause_waits_for_the_next_resumable_checkpoint_then_resume_continues():
+    hw = Hardware()
+    eng, _ = make(hw)
+
+    async def operator():
+        await asyncio.sleep(0.02)          # during the non-resumable scan
+        assert eng.pause()
+        await asyncio.sleep(0.1)
+        assert eng.state == State.PAUSED and eng.phase == "park" and "park" not in hw.log
+        assert eng.resume()
+
+    op = asyncio.ensure_future(operator())
+    out = await eng.run(two_phase_plan(hw, dt_scan=0.05))
+    await op
+    assert out.exit_status == "success" and hw.log[-1] == "park"
+    assert out.interruptions == ({"kind": "pause", "phase": "park", "resumed": True},)
+
+
+async def test_an_unexpected_error_fails_the_run_and_still_makes_safe():
+    hw = Hardware()
+    eng, _ = make(hw)
+
+    async def bug():
+        raise ZeroDivisionError("x")
+
+    def plan():
+        yield checkpoint("prep")
+        yield call(bug)
+
+    out = await eng.run(plan())
+    assert out.exit_status == "fail" and "ZeroDivisionError" in out.reason and hw.safe_runs == [False]
+
+
+async def test_one_run_at_a_time():
+    hw = Hardware()
+    eng, _ = make(hw)
+    first = asyncio.ensure_future(eng.run(two_phase_plan(hw, dt_scan=0.1)))
+    await asyncio.sleep(0.01)
+    with pytest.raises(RuntimeError, match="one run at a time"):
+        await eng.run(two_phase_plan(hw))
+    assert (await first).exit_status == "success"

@@ -1,0 +1,75 @@
+import asyncio
+
+import pytest
+
+from drivers.base import DeviceFault, DeviceTimeout, ProtocolError
+from drivers.shutter import SC10Shutter
+
+
+@pytest.fixture
+async def sh(emulators, configs):
+    dev = SC10Shutter(configs.shutter, url=emulators.addresses["shutter"])
+    await dev.connect()
+    yield dev
+    await dev.shut()
+    await dev.close()
+
+
+async def test_identity(sh):
+    ident = await sh.identity()
+    assert ident.model.startswith("THORLABS SC10") and ident.firmware == "1.07"
+
+
+async def test_open_shut_and_shared_state(sh, emulators):
+    await sh.open()
+    assert await sh.is_open()
+    assert emulators.state.shutter_open
+    await sh.open()  # idempotent although ens toggles
+    assert await sh.is_open()
+    await sh.shut()
+    assert not await sh.is_open()
+    assert not emulators.state.shutter_open
+    await sh.shut()
+    assert not await sh.is_open()
+
+
+async def test_blade_takes_a_few_ms(sh):
+    await sh.command("ens")
+    assert (await sh.command("closed?")) == ["1"]  # still travelling
+    await asyncio.sleep(0.05)
+    assert (await sh.command("closed?")) == ["0"]
+
+
+async def test_settings_and_refusals(sh):
+    await sh.command("open=250")
+    assert await sh.command("open?") == ["250"]
+    with pytest.raises(DeviceFault, match="CMD_ARG_INVALID"):
+        await sh.command("mode=9")
+    with pytest.raises(DeviceFault, match="CMD_NOT_DEFINED"):
+        await sh.command("frobnicate=1")
+    await sh.command("mode=1")
+
+
+async def test_interlock_then_recovery(sh, emulators):
+    await sh.open()
+    emulators.inject("shutter", "interlock")
+    await asyncio.sleep(0.05)
+    assert not await sh.is_open()
+    assert await sh.interlocked()
+    with pytest.raises(DeviceFault, match="interlock"):
+        await sh.open()
+    emulators.clear("shutter")
+    await sh.open()
+    assert await sh.is_open()
+
+
+@pytest.mark.parametrize("fault,error", [("mute", DeviceTimeout), ("drop", DeviceTimeout),
+                                         ("corrupt", ProtocolError), ("slow", DeviceTimeout)])
+async def test_line_faults_then_recovery(sh, emulators, fault, error):
+    emulators.inject("shutter", fault, 0.4 if fault == "slow" else None)
+    with pytest.raises(error) as e:
+        await sh.is_open(timeout=0.2)
+    assert e.value.device == "shutter"
+    emulators.clear("shutter")
+    await asyncio.sleep(0.3)
+    assert await sh.is_open() is False
