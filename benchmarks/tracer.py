@@ -22,7 +22,7 @@ from controller.config import config_path, load
 from sim.pose import look_direction
 from sim.scene.build import build_scene
 from sim.scene.config import SceneConfig
-from sim.tracer import Tracer, cosine_directions
+from sim.tracer import Tracer
 
 SENSOR = np.array([-30.5, -0.5, 16.46])
 TRANSMITTING = {"tree_needle": 0.2, "pine_top": 0.2, "deciduous_leaf": 0.4, "grass": 0.3}
@@ -64,10 +64,9 @@ def main():
     zen, saz = np.radians(53.318248), np.radians(68.070033)
     sun = np.array([np.sin(zen) * np.sin(saz), np.sin(zen) * np.cos(saz), np.cos(zen)])
     P, N = hits.point[hits.hit], hits.normal[hits.hit]
-    Os, _ = tracer._surface_origins(P, N)
-    lit = N @ sun > 0
-    Osb = Os[lit].astype(np.float32)
-    Ds = np.broadcast_to(sun.astype(np.float32), Osb.shape).copy()
+    Os, Ds, cos = tracer._surface_rays(P, N, 0, sun=sun)
+    lit = cos > 0
+    Osb, Ds = Os[lit], Ds[lit]
     tb_s, _ = best_of(lambda: bare.run(Osb, Ds, query="OCCLUDED"))
     to_s, vis = best_of(lambda: tracer.sun_visibility(P, N, sun))
     print(f"shadow_rays={int(lit.sum())}")
@@ -78,9 +77,7 @@ def main():
     k, n_sky = 16, 20000
     pick = np.random.default_rng(1).choice(len(P), n_sky, replace=False)
     Pk, Nk = P[pick], N[pick]
-    Ok, Nn = tracer._surface_origins(Pk, Nk)
-    Dk = cosine_directions(Nn, k, np.random.default_rng(2)).reshape(-1, 3).astype(np.float32)
-    Ok = np.repeat(Ok, k, axis=0).astype(np.float32)
+    Ok, Dk, _ = tracer._surface_rays(Pk, Nk, k, np.random.default_rng(2))
     tb_k, _ = best_of(lambda: bare.run(Ok, Dk, query="OCCLUDED"))
     to_k, F = best_of(lambda: tracer.sky_view(Pk, Nk, k, np.random.default_rng(2)))
     print(f"sky_rays={len(Dk)}")

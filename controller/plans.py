@@ -46,7 +46,8 @@ from controller.collection_config import CollectionConfig
 from controller.engine import Plan, call, checkpoint, spawn
 from controller.records import RecordWriter
 from controller.weather_log import WeatherService, snapshot_row
-from drivers.base import DeviceError, LineFrame, ProtocolError, Shutter, Spectrometer, Turntable, WeatherStation
+from drivers.base import (DeviceError, DeviceFault, DeviceTimeout, LineFrame, NotConnected, ProtocolError, Shutter,
+                          Spectrometer, Turntable, WeatherStation)
 from sim.instrument import Instrument
 from sim.pose import Mount, mount_pose
 
@@ -296,7 +297,14 @@ async def preflight(ctx: CollectionContext) -> None:
     """Every device answers (identities into the manifest); the weather is read (the suspenders judge it)."""
     ids = {}
     for dev in ctx.devices.all():
-        ident = await dev.identity(timeout=ctx.timeout)
+        try:
+            ident = await dev.identity(timeout=ctx.timeout)
+        except (NotConnected, DeviceTimeout) as e:
+            # Lost in an earlier hour: open the link again once before calling it lost.
+            ctx.on_event("reconnect", device=dev.name, error=str(e))
+            await dev.close()
+            await dev.connect(timeout=ctx.timeout)
+            ident = await dev.identity(timeout=ctx.timeout)
         ids[dev.name] = {"model": ident.model, "serial": ident.serial, "firmware": ident.firmware,
                          "address": ident.address}
     ctx.record.update_start(devices=ids)
@@ -305,7 +313,9 @@ async def preflight(ctx: CollectionContext) -> None:
 
 
 async def shut_shutter(ctx: CollectionContext) -> None:
+    """Shutter closed and no acquisition left running (an earlier hour may have lost the link mid-scan)."""
     await ctx.devices.shutter.shut(timeout=ctx.timeout)
+    await ctx.devices.spectrometer.stop(timeout=ctx.timeout)
 
 
 async def move_to_start(ctx: CollectionContext) -> None:
@@ -328,8 +338,16 @@ async def start_flight(ctx: CollectionContext) -> None:
     acq = ctx.acquisition
     await acq.wait_until(lambda: acq.lines >= 1)
     await ctx.devices.turntable.fly(ctx.instrument.angular_velocity_deg_s, timeout=ctx.timeout)
-    n = ctx.instrument.dark_lines_start
-    await acq.wait_until(lambda: acq.dark_start >= n)
+    ins = ctx.instrument
+    n, start = ins.dark_lines_start, ctx.start_angle_deg - ins.ifov_deg / 2
+    # At least the dark lines asked for, and the table at the start angle (its acceleration lags the run-up).
+    limit_s = 2.0 * n / ins.line_rate_hz + 10.0
+    try:
+        await asyncio.wait_for(acq.wait_until(lambda: acq.dark_start >= n and acq.encoder_deg
+                                              and acq.encoder_deg[-1] >= start), limit_s)
+    except TimeoutError:
+        raise DeviceFault("turntable", f"did not reach the start angle {ctx.start_angle_deg:g} deg in {limit_s:g} s "
+                                       f"(at {acq.encoder_deg[-1] if acq.encoder_deg else float('nan'):.3f} deg)") from None
 
 
 async def open_and_scan(ctx: CollectionContext) -> None:

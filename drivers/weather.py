@@ -131,7 +131,7 @@ class ModbusWeatherStation(WeatherStation):
             await self._connect(timeout)
         fn = self.client.read_input_registers if table == "input" else self.client.read_holding_registers
         try:
-            rr = await asyncio.wait_for(fn(address, count=count, device_id=self.config.unit_id), timeout + 0.5)
+            rr = await asyncio.wait_for(fn(address, count=count, device_id=self.config.unit_id), timeout)
         except (TimeoutError, ModbusIOException) as e:
             raise DeviceTimeout(DEVICE, f"no valid reply reading {table} {address}+{count} in {timeout} s "
                                         f"({e or 'timeout'})") from None

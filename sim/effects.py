@@ -334,7 +334,8 @@ def apply(name: str, params: Mapping, cube: np.ndarray, ctx: Context, *, domain:
         t = (np.arange(cube.shape[0]) - c0) / (c1 - c0)
         a, b = spectral_values(p, "start", ctx.wavelength_nm), spectral_values(p, "end", ctx.wavelength_nm)
         return cube + (a + t[:, None] * (b - a))[:, None, :]
-    bias = ctx.bias_cube(cube.shape[0]) if domain == "counts" else 0.0
+    bias = (np.broadcast_to(ctx.bias_cube(cube.shape[0]), (cube.shape[0], 1, cube.shape[2]))
+            if domain == "counts" else np.zeros((cube.shape[0], 1, 1)))
     if name == "gain":
         return bias + (1.0 + spectral_values(p, "error", ctx.wavelength_nm)) * (cube - bias)
     if name == "noise":
@@ -344,7 +345,7 @@ def apply(name: str, params: Mapping, cube: np.ndarray, ctx: Context, *, domain:
             raise ValueError("noise: needs rng and ctx.noise_covariance")
         return cube + correlated_noise(cube.shape, (p["scale"] ** 2 - 1.0) * ctx.noise_covariance, rng)
     sl = ctx.open_lines
-    bias_open = bias[sl] if domain == "counts" else 0.0
+    bias_open = bias[sl]
     signal = cube[sl] - bias_open
     if name in _SIGNAL_OPS:
         new = _SIGNAL_OPS[name](signal, p, ctx, sl)

@@ -169,6 +169,8 @@ class _Scan:
     bands: np.ndarray       # (B, W) band_matrix
     path: atmos.AtmosphericPath
     dayofyear: int
+    zenith_deg: np.ndarray  # (lines,) apparent sun zenith at each line's time
+    to_sun: np.ndarray      # (lines, 3) unit vector to the sun, scene frame
 
 
 def _scan(ctx: RenderContext) -> _Scan:
@@ -177,26 +179,22 @@ def _scan(ctx: RenderContext) -> _Scan:
     def make():
         inst = ctx.instrument
         m = band_matrix(MODEL_WAVELENGTH_NM, inst.band_center_nm, inst.band_fwhm_nm)
+        # SPA for every line of the scan at once (the same call in every worker, so the same bits).
+        times = np.asarray(ctx.times_utc).astype("datetime64[ns]")
+        atm = ctx.atmosphere
+        sp = solar_position_at_site(times, ctx.site, pressure_hpa=atm.pressure_hpa, temperature_c=atm.temperature_c)
+        zen = np.asarray(sp.zenith_deg, float)
+        to_sun = sun_direction_scene(zen, np.asarray(sp.azimuth_deg, float), ctx.site)
         # The path terms barely change over one scan: build them once, at the middle open-shutter line.
         open_ = np.flatnonzero(~np.asarray(ctx.shutter_closed, bool))
         mid = int(open_[len(open_) // 2]) if len(open_) else ctx.lines // 2
-        zen, to_sun, doy = _sun(ctx, mid)
-        irr = atmos.solar_irradiance(ctx.atmosphere, zen, doy)
-        return _Scan(world, m, atmos.AtmosphericPath.build(ctx.atmosphere, irr, to_sun), doy)
+        day = times[mid].astype("datetime64[D]")
+        doy = int((day - day.astype("datetime64[Y]")).astype(int)) + 1
+        irr = atmos.solar_irradiance(atm, float(zen[mid]), doy)
+        return _Scan(world, m, atmos.AtmosphericPath.build(atm, irr, to_sun[mid]), doy, zen, to_sun)
 
     return _cached("scan", (ctx.world, ctx.instrument, ctx.atmosphere, ctx.site, ctx.times_utc,
                             ctx.shutter_closed), make)
-
-
-def _sun(ctx: RenderContext, line: int) -> tuple[float, np.ndarray, int]:
-    """Apparent zenith [deg], unit vector to the sun (scene frame) and day of year at a line's time."""
-    t = np.asarray(ctx.times_utc)[line : line + 1].astype("datetime64[ns]")
-    atm = ctx.atmosphere
-    sp = solar_position_at_site(t, ctx.site, pressure_hpa=atm.pressure_hpa, temperature_c=atm.temperature_c)
-    zen, az = float(sp.zenith_deg[0]), float(sp.azimuth_deg[0])
-    day = t[0].astype("datetime64[D]")
-    doy = int((day - day.astype("datetime64[Y]")).astype(int)) + 1
-    return zen, sun_direction_scene(zen, az, ctx.site), doy
 
 
 # --- one line ----------------------------------------------------------------------------------------------------
@@ -212,8 +210,8 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, origin: np.ndarray, dirs:
     """Spectral radiance ``(n, W)`` at the aperture along unit rays ``dirs`` ``(n, 3)``, and per-ray truth."""
     tracer, table = scan.world.tracer, scan.world.materials
     atm = ctx.atmosphere
-    zen, to_sun, _ = _sun(ctx, line)
-    irr = atmos.solar_irradiance(atm, zen, scan.dayofyear)
+    to_sun = scan.to_sun[line]
+    irr = atmos.solar_irradiance(atm, float(scan.zenith_deg[line]), scan.dayofyear)
     n = len(dirs)
     hits = tracer.trace(np.broadcast_to(origin, (n, 3)), dirs)
     h = np.flatnonzero(hits.hit)
@@ -234,7 +232,9 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, origin: np.ndarray, dirs:
         # Background L_b: the mean reflectance of the surroundings the blocked rays hit, lit by the global
         # irradiance (one bounce, Lambertian, unshadowed).
         bg_mat = np.where(bg.hit, bg.material, -1).reshape(len(h), k)
-        counts = np.stack([(bg_mat == m).sum(1) for m in range(len(table.names))], 1)
+        m = len(table.names)
+        rows = np.repeat(np.arange(len(h)), k)[bg_mat.ravel() >= 0]
+        counts = np.bincount(rows * m + bg_mat.ravel()[bg_mat.ravel() >= 0], minlength=len(h) * m).reshape(-1, m)
         blocked = np.maximum(counts.sum(1, keepdims=True), 1)
         L_b = (counts / blocked) @ table.reflectance * (irr.E_global_horizontal / np.pi)
         mirror = mirror_direction(Ns, to_viewer)
@@ -271,8 +271,7 @@ def _render_line(scan: _Scan, ctx: RenderContext, line: int) -> dict[str, np.nda
     out["shadow"] = np.where(hit, 1.0 - vis.reshape(samples, k), 0.0).sum(1) / div
     out["sky_view"] = np.where(some, np.where(hit, F.reshape(samples, k), 0.0).sum(1) / div, np.nan)
     out["range_m"] = np.where(some, np.where(hit, hits.t.reshape(samples, k), 0.0).sum(1) / div, np.nan)
-    return {name: a.astype(out[name].dtype if name == "radiance" else TRUTH_IMAGES[name][0])
-            for name, a in out.items()}
+    return {name: a if name == "radiance" else a.astype(TRUTH_IMAGES[name][0]) for name, a in out.items()}
 
 
 def render_lines(context: RenderContext, line_indices) -> dict[str, np.ndarray]:
@@ -309,8 +308,8 @@ def psf_halo_lines(context: RenderContext) -> int:
 
 def _open_runs(closed: np.ndarray) -> list[tuple[int, int]]:
     """``[start, stop)`` of each run of open-shutter lines."""
-    edges = np.diff(np.concatenate([[1], (~closed).astype(np.int8) * 0 + closed.astype(np.int8), [1]]))
-    return list(zip(np.flatnonzero(edges == -1), np.flatnonzero(edges == 1)))
+    edges = np.diff(np.concatenate([[0], (~closed).astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
 
 
 def counts_lines(context: RenderContext, radiance, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,7 @@ from embreex.mesh_construction import TriangleMesh
 
 from sim.scene.build import Scene
 from sim.scene.maps import MapStack
-from sim.tracer_kernels import hit_attributes, resolve_materials
+from sim.tracer_kernels import hit_attributes, resolve_materials, surface_rays
 
 #: Transmittance below which a shadow ray counts as blocked.
 SHADOW_CUTOFF = 1e-3
@@ -205,25 +205,37 @@ class Tracer:
                     group=grp, face=face, uv=uv, texture_z=tz)
 
     # -- shadow and sky rays ------------------------------------------------
-    def _pass_fraction(self, O, D, factor: np.ndarray, max_layers: int, solid, layered, layered_faces) -> np.ndarray:
+    def _pass_fraction(self, O, D, factor: np.ndarray, max_layers: int, solid, layered, layered_faces,
+                       small_layered: bool = False) -> np.ndarray:
         """Fraction (n,) of each ray that gets out of the scene.
 
         One any-hit query on the whole scene settles most rays (they escape);
         the occluded ones are 0 if a ``solid`` face is in the way, else walked
+        (with ``small_layered``, the solid faces are asked first and only rays
+        meeting the few layered faces are walked)
         hit by hit through the ``layered`` faces, multiplying ``factor`` (per
         material; NULL texels pass with 1) until below SHADOW_CUTOFF.
         """
         out = np.ones(len(O))
         if not len(O):
             return out
-        todo = np.flatnonzero(self._full.run(O, D, query="OCCLUDED") != -1)
         if layered is None:
-            out[todo] = 0.0
+            out[self._full.run(O, D, query="OCCLUDED") != -1] = 0.0
             return out
-        if solid is not None and len(todo):
-            blocked = solid.run(O[todo], D[todo], query="OCCLUDED") != -1
-            out[todo[blocked]] = 0.0
-            todo = todo[~blocked]
+        if small_layered:
+            # Few layered faces (NULL-holed nets): solid first, then only rays that meet the layer.
+            todo = np.arange(len(O))
+            if solid is not None:
+                todo = np.flatnonzero(solid.run(O, D, query="OCCLUDED") == -1)
+                out[:] = 0.0
+                out[todo] = 1.0
+            todo = todo[layered.run(O[todo], D[todo], query="OCCLUDED") != -1]
+        else:
+            todo = np.flatnonzero(self._full.run(O, D, query="OCCLUDED") != -1)
+            if solid is not None and len(todo):
+                blocked = solid.run(O[todo], D[todo], query="OCCLUDED") != -1
+                out[todo[blocked]] = 0.0
+                todo = todo[~blocked]
         Oc, Dc = O[todo], D[todo]
         for _ in range(max_layers):
             if not len(todo):
@@ -243,11 +255,17 @@ class Tracer:
             out[todo] = 0.0
         return out
 
-    def _surface_origins(self, points, normals):
-        P = np.asarray(points, np.float64)
-        N = np.asarray(normals, np.float64)
-        N = N / np.linalg.norm(N, axis=1, keepdims=True)
-        return P + 4 * _offset(P)[:, None] * N, N
+    @staticmethod
+    def _surface_rays(points, normals, k, rng=None, sun=None):
+        """Origins (float32) lifted off the surfaces, directions, and cos(normal, sun) for sun rays."""
+        P = np.ascontiguousarray(points, np.float64)
+        N = np.ascontiguousarray(normals, np.float64)
+        n = len(P)
+        m = n * k if k else n
+        O, D = np.empty((m, 3), np.float32), np.empty((m, 3), np.float32)
+        u = rng.random((2, n, k)) if k else np.zeros((2, 1, 1))
+        cos = surface_rays(P, N, k, u[0], u[1], np.zeros(3) if sun is None else sun, O, D)
+        return O, D, cos
 
     def sun_visibility(self, points: np.ndarray, normals: np.ndarray, sun_dir: np.ndarray, *,
                        max_layers: int = 32) -> np.ndarray:
@@ -255,17 +273,18 @@ class Tracer:
 
         0 where the sun is behind the facet (cos <= 0) or an opaque face blocks
         it; otherwise the product of the transmittances of the leaves and
-        needles the shadow ray passes (NULL texels pass freely). For light
-        transmitted through a leaf itself, ask with the leaf's other normal.
+        needles the shadow ray passes (NULL texels pass freely; the walk stops
+        below SHADOW_CUTOFF). For light transmitted through a leaf itself, ask
+        with the leaf's other normal.
         """
-        O, N = self._surface_origins(points, normals)
         s = np.asarray(sun_dir, float).reshape(3)
-        s = s / np.linalg.norm(s)
+        O, D, cos = self._surface_rays(points, normals, 0, sun=s / np.linalg.norm(s))
         vis = np.zeros(len(O))
-        lit = np.flatnonzero(N @ s > 0)
+        lit = np.flatnonzero(cos > 0)
+        if len(lit) == len(O):
+            return self._pass_fraction(O, D, self.transmittance, max_layers, self._opaque, self._see, self._see_faces)
         if len(lit):
-            D = np.broadcast_to(s.astype(np.float32), (len(lit), 3)).copy()
-            vis[lit] = self._pass_fraction(O[lit].astype(np.float32), D, self.transmittance, max_layers,
+            vis[lit] = self._pass_fraction(O[lit], D[lit], self.transmittance, max_layers,
                                            self._opaque, self._see, self._see_faces)
         return vis
 
@@ -276,12 +295,10 @@ class Tracer:
         Monte Carlo with ``n_rays`` cosine-weighted rays per point; the
         standard error is sqrt(F (1 - F) / n_rays). Any non-NULL face blocks.
         """
-        O, N = self._surface_origins(points, normals)
-        D = cosine_directions(N, n_rays, rng).reshape(-1, 3).astype(np.float32)
-        Orep = np.repeat(O, n_rays, axis=0).astype(np.float32)
-        free = self._pass_fraction(Orep, D, np.zeros(len(self.scene.material_names)), max_layers,
-                                   self._unholed, self._holed, self._holed_faces)
-        return free.reshape(len(O), n_rays).mean(axis=1)
+        O, D, _ = self._surface_rays(points, normals, n_rays, rng)
+        free = self._pass_fraction(O, D, np.zeros(len(self.scene.material_names)), max_layers,
+                                   self._unholed, self._holed, self._holed_faces, small_layered=True)
+        return free.reshape(len(points), n_rays).mean(axis=1)
 
     def background(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator
                    ) -> tuple[np.ndarray, Hits]:
@@ -290,6 +307,5 @@ class Tracer:
         The hits (n * n_rays rays, point-major) are what radiometry needs for
         L_b, the radiance of the surroundings in the (1 - F) term; misses are sky.
         """
-        O, N = self._surface_origins(points, normals)
-        D = cosine_directions(N, n_rays, rng)
-        return D, self.trace(np.repeat(O, n_rays, axis=0), D.reshape(-1, 3))
+        O, D, _ = self._surface_rays(points, normals, n_rays, rng)
+        return D.reshape(len(points), n_rays, 3), self.trace(O, D)

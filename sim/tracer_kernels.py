@@ -96,3 +96,45 @@ def hit_attributes(face, D, uv, fn, tangents, face_object, face_group, face_bmap
         else:
             for b in range(K):
                 tz_out[i, b] = np.nan
+
+
+@njit(cache=True)
+def surface_rays(P, N, k, u1, u2, sun, O_out, D_out):
+    """Rays leaving surface points: origins lifted along the unit normal (4x the re-cast offset).
+
+    With ``k`` > 0: ``k`` cosine-weighted directions per point (Malley's method on
+    the uniform numbers ``u1``, ``u2`` (n, k)) into ``D_out`` (n*k, 3), origins repeated.
+    With ``k`` == 0: direction ``sun`` for every point; returns cos(normal, sun) per point.
+    """
+    n = P.shape[0]
+    cosines = np.empty(n)
+    for i in range(n):
+        nx, ny, nz = N[i, 0], N[i, 1], N[i, 2]
+        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+        nx, ny, nz = nx / ln, ny / ln, nz / ln
+        eps = 4.0 * (1e-4 + 4e-7 * (abs(P[i, 0]) + abs(P[i, 1]) + abs(P[i, 2])))
+        ox, oy, oz = P[i, 0] + eps * nx, P[i, 1] + eps * ny, P[i, 2] + eps * nz
+        if k == 0:
+            O_out[i, 0], O_out[i, 1], O_out[i, 2] = ox, oy, oz
+            D_out[i, 0], D_out[i, 1], D_out[i, 2] = sun[0], sun[1], sun[2]
+            cosines[i] = nx * sun[0] + ny * sun[1] + nz * sun[2]
+            continue
+        cosines[i] = 1.0
+        if abs(nx) < 0.9:
+            tx, ty, tz = 0.0, nz, -ny  # n x (1, 0, 0)
+        else:
+            tx, ty, tz = -nz, 0.0, nx  # n x (0, 1, 0)
+        lt = np.sqrt(tx * tx + ty * ty + tz * tz)
+        tx, ty, tz = tx / lt, ty / lt, tz / lt
+        bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+        for j in range(k):
+            r = np.sqrt(u1[i, j])
+            phi = 2.0 * np.pi * u2[i, j]
+            x, y = r * np.cos(phi), r * np.sin(phi)
+            z = np.sqrt(max(0.0, 1.0 - u1[i, j]))
+            q = i * k + j
+            O_out[q, 0], O_out[q, 1], O_out[q, 2] = ox, oy, oz
+            D_out[q, 0] = x * tx + y * bx + z * nx
+            D_out[q, 1] = x * ty + y * by + z * ny
+            D_out[q, 2] = x * tz + y * bz + z * nz
+    return cosines

@@ -9,7 +9,7 @@ the measured spectrum across the bands.
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, sparse
 
 
 def roi_masks(labels, ids=None, *, erode: int = 0, min_pixels: int = 1) -> dict[int, np.ndarray]:
@@ -56,19 +56,18 @@ def roi_spectra(cube, labels, ids=None) -> dict:
     ids = list(map(int, ids))
     flat = X.reshape(-1, B)
     ok = np.isfinite(flat).all(axis=1)
-    # Map ids to 0..K-1 (K = "elsewhere") so one bincount per band does the sums.
-    idx = np.full(lab.shape, len(ids), np.int64)
-    for k, v in enumerate(ids):
-        idx[lab == v] = k
-    idx[~ok] = len(ids)
-    K = len(ids) + 1
-    cnt = np.bincount(idx, minlength=K)[:-1].astype(np.float64)
-    s1 = np.empty((len(ids), B)); s2 = np.empty((len(ids), B))
-    clean = np.where(ok[:, None], flat, 0.0)
-    for b in range(B):
-        v = clean[:, b]
-        s1[:, b] = np.bincount(idx, weights=v, minlength=K)[:-1]
-        s2[:, b] = np.bincount(idx, weights=v * v, minlength=K)[:-1]
+    K = len(ids)
+    idv = np.asarray(ids, np.int64)
+    srt = np.argsort(idv)
+    pos = np.clip(np.searchsorted(idv[srt], lab), 0, max(K - 1, 0))
+    hit = ok & (idv[srt][pos] == lab) if K else np.zeros(lab.shape, bool)
+    sub = flat[hit]
+    # One sparse region-indicator product gives every region's sums at once.
+    ind = sparse.csr_matrix((np.ones(sub.shape[0]), (srt[pos[hit]], np.arange(sub.shape[0]))),
+                            shape=(K, sub.shape[0]))
+    cnt = np.asarray(ind.sum(axis=1)).ravel()
+    s1 = np.asarray(ind @ sub)
+    s2 = np.asarray(ind @ (sub * sub))
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = s1 / cnt[:, None]
         var = np.maximum(s2 / cnt[:, None] - mean ** 2, 0.0)

@@ -13,7 +13,7 @@ process takes effect at the emulator's next command (or within ~20 ms).
 from __future__ import annotations
 
 import time
-from multiprocessing import resource_tracker, shared_memory
+from multiprocessing import shared_memory
 
 import numpy as np
 
@@ -75,10 +75,9 @@ class SharedState:
 
     @classmethod
     def attach(cls, name: str) -> "SharedState":
-        shm = shared_memory.SharedMemory(name=name)
-        # The creator owns the block: keep this process's tracker from unlinking it at exit.
-        resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
-        return cls(shm, False)
+        # Spawned children share the launcher's resource tracker, which unlinks the
+        # block only if the launcher dies without doing so itself.
+        return cls(shared_memory.SharedMemory(name=name), False)
 
     @property
     def name(self) -> str:

@@ -219,3 +219,14 @@ def build_scene(cfg: SceneConfig, *, include_truth_only: bool = False, seed: int
         dy = drng.uniform(d.region_min_m[1], d.region_max_m[1], d.count)
         asm.add(deciduous(d, dx, dy, sample_height(z, tc, dx, dy), drng), "deciduous", "deciduous")
     return asm.pack(placed, trees, grey)
+
+
+def scene_from_parts(items: list[tuple[Part, str, str, MaterialImage | None]]) -> Scene:
+    """A scene from ready-made pieces ``(part, object name, group name, material map or None)``.
+
+    For small test and export scenes that don't come from a SceneConfig.
+    """
+    asm = _Assembly()
+    for part, obj, group, mimg in items:
+        asm.add(part, obj, group, asm.add_material_map(f"{obj}:{len(asm.material_maps)}", mimg) if mimg is not None else -1)
+    return asm.pack([], {}, None)

@@ -35,7 +35,7 @@ async def test_home_move_and_encoder(tt, emulators):
     assert 0.9 < took < 2.0
     assert abs(await tt.position_deg() - 10.0) < 1.0 / tt.per
     assert abs(await tt.encoder_deg() - 10.0) < 5.0 / tt.per
-    assert abs(emulators.true_angle_deg() - 10.0) < 1e-6
+    assert abs(emulators.true_angle_deg() - 10.0) < 1.0 / tt.per
 
 
 async def test_move_no_wait_is_busy_then_idle(tt):

@@ -1,0 +1,204 @@
+"""The chunk renderer: bit-identical whatever the chunking (also on a Dask LocalCluster), geometry that
+lands where a hand calculation puts it, and counts that calibrate back to the rendered radiance.
+
+The world here is a small analytic one (a ground plane and a box, traced in numpy) so the test is fast
+and its geometry is known exactly; shading, sun, atmosphere and band integration are the real ones.
+"""
+
+from dataclasses import dataclass, replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from controller.config import config_path, load
+from sim.atmosphere import Atmosphere
+from sim.calibrate import calibrate
+from sim.instrument import Instrument
+from sim.materials import material_table
+from sim.pose import Mount, mount_pose
+from sim.render import BuiltWorld, RenderContext, counts_lines, render_lines, render_scan
+from sim.sensor import SensorEffects
+from sim.site import Site
+from sim.tracer import cosine_directions
+
+BOX_MIN, BOX_MAX = np.array([8.0, -1.5, 0.0]), np.array([10.0, 1.5, 2.0])
+MATERIALS = ("grass_canopy", "dirt", "white_tarp")
+
+
+class PlaneAndBoxTracer:
+    """Ground z = 0 (dirt for x < 5 m, grass beyond; object 0) and a white box (object 1), as sim.tracer.Tracer."""
+
+    def trace(self, origins, directions):
+        O, D = np.asarray(origins, float), np.asarray(directions, float)
+        n = len(O)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_plane = np.where(D[:, 2] < 0, -O[:, 2] / D[:, 2], np.inf)
+            t0, t1 = (BOX_MIN - O) / D, (BOX_MAX - O) / D
+        near, far = np.nanmax(np.minimum(t0, t1), 1), np.nanmin(np.maximum(t0, t1), 1)
+        t_box = np.where((near <= far) & (near > 0), near, np.inf)
+        on_box = t_box < t_plane
+        t = np.minimum(t_box, t_plane)
+        hit = np.isfinite(t)
+        P = O + np.where(hit, t, 0)[:, None] * D
+        normal = np.tile([0.0, 0.0, 1.0], (n, 1))
+        face = np.argmin(np.abs(np.concatenate([P - BOX_MIN, P - BOX_MAX], 1)), 1)
+        box_n = np.zeros((n, 3))
+        box_n[np.arange(n), face % 3] = np.where(face < 3, -1.0, 1.0)
+        normal[on_box] = box_n[on_box]
+        material = np.where(on_box, 2, np.where(P[:, 0] < 5.0, 1, 0))
+        return SimpleNamespace(hit=hit, t=np.where(hit, t, np.inf), point=P, normal=normal.astype(np.float32),
+                               shading_normal=normal.astype(np.float32),
+                               material=np.where(hit, material, -1).astype(np.int32),
+                               object=np.where(hit, on_box.astype(int), -1).astype(np.int32))
+
+    def _from(self, points, normals):
+        return np.asarray(points, float) + 1e-6 * np.asarray(normals, float)
+
+    def sun_visibility(self, points, normals, sun_dir):
+        s = np.asarray(sun_dir, float)
+        facing = np.asarray(normals, float) @ s > 0
+        blocked = self.trace(self._from(points, normals), np.broadcast_to(s, (len(points), 3))).hit
+        return (facing & ~blocked).astype(float)
+
+    def background(self, points, normals, n_rays, rng):
+        D = cosine_directions(np.asarray(normals, float), n_rays, rng)
+        O = np.repeat(self._from(points, normals), n_rays, axis=0)
+        return D, self.trace(O, D.reshape(-1, 3))
+
+
+@dataclass(frozen=True)
+class PlaneAndBox:
+    def build(self) -> BuiltWorld:
+        return BuiltWorld(PlaneAndBoxTracer(), material_table(MATERIALS))
+
+
+LINES, DARK = 16, 2
+
+
+@pytest.fixture(scope="module")
+def context() -> RenderContext:
+    misi = load(config_path("sensors/misi.toml"), Instrument)
+    # Coarse pixels (1 deg) so a few lines and samples cover the box 40 m away.
+    inst = misi.scaled(pixels_per_line=24, lines_per_scan=LINES - 2 * DARK, sweep_deg=LINES - 2 * DARK,
+                       scan_angle_start_deg=-5.0, dark_lines=DARK)
+    inst = replace(inst, oversampling=2)
+    site = load(config_path("site/microscene.toml"), Site)
+    mount = Mount(position_m=(-30.0, 0.0, 16.46), turntable_zero_azimuth_deg=84.0)
+    poses = tuple(mount_pose((line - DARK) * inst.ifov_deg, mount) for line in range(LINES))
+    t0 = np.datetime64("2003-08-28T14:00:00", "ns")
+    times = t0 + (np.arange(LINES) * 50_000_000).astype("timedelta64[ns]")
+    closed = np.zeros(LINES, bool)
+    closed[:DARK] = closed[-DARK:] = True
+    return RenderContext(instrument=inst, site=site, mount=mount, poses=poses, times_utc=times,
+                         shutter_closed=closed, atmosphere=Atmosphere(990.0, 22.0, 60.0), world=PlaneAndBox(),
+                         seed=5, sky_rays=8)
+
+
+@pytest.fixture(scope="module")
+def whole(context):
+    return render_lines(context, range(LINES))
+
+
+def _same(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+        assert a[k].tobytes() == b[k].tobytes(), f"{k} differs"
+
+
+def test_render_lines_is_bit_identical_whatever_the_chunking(context, whole):
+    parts = [render_lines(context, c) for c in ([9, 10, 11, 12, 13, 14, 15], [0, 1, 2], [3], [4, 5, 6, 7, 8])]
+    order = np.argsort(np.concatenate([[9, 10, 11, 12, 13, 14, 15], [0, 1, 2], [3], [4, 5, 6, 7, 8]]))
+    _same(whole, {k: np.concatenate([p[k] for p in parts])[order] for k in whole})
+
+
+def test_counts_are_bit_identical_whatever_the_blocks(context, whole):
+    radiance = whole["radiance"]
+    full = counts_lines(context, radiance, 0, LINES)
+    for cuts in ([0, 3, 11, 16], [0, 1, 2, 5, 6, 16], [0, 8, 16]):
+        blocks = [counts_lines(context, radiance, a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+        assert np.array_equal(np.concatenate([b[0] for b in blocks]), full[0])
+        assert np.array_equal(np.concatenate([b[1] for b in blocks]), full[1])
+    assert np.array_equal(render_scan(context, chunk_lines=5)["counts"], full[0])
+
+
+def test_a_dask_local_cluster_render_equals_the_local_one(context, whole):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1") as cluster, distributed.Client(cluster) as client:
+        chunks = [range(0, 5), range(5, 11), range(11, LINES)]
+        futures = client.map(render_lines, [context] * len(chunks), chunks, pure=False)
+        parts = client.gather(futures)
+    _same(whole, {k: np.concatenate([p[k] for p in parts]) for k in whole})
+
+
+def test_dark_lines_see_no_scene_and_their_counts_are_bias_and_noise(context, whole):
+    assert np.all(whole["radiance"][:DARK] == 0) and np.all(whole["radiance"][-DARK:] == 0)
+    assert np.all(whole["material"][:DARK] == -1)
+    counts, saturated = counts_lines(context, whole["radiance"], 0, LINES)
+    assert counts.shape == (LINES, 24, context.instrument.bands) and counts.dtype == np.uint16
+    dark = counts[context.shutter_closed].astype(float)
+    np.testing.assert_allclose(dark.mean(axis=(0, 1)), context.instrument.bias_counts, atol=1.5)
+    assert dark.std(axis=(0, 1)).min() > 1.0            # the noise is there
+    assert not saturated.any()
+
+
+def test_the_box_falls_in_the_lines_and_samples_a_hand_calculation_predicts(context, whole):
+    inst = context.instrument
+    ifov = inst.ifov_deg
+    x, y, z = context.mount.position_m
+    # The middle of the box's front face (x = 8 m): its scene azimuth and elevation from the aperture.
+    dx, dy, dz = BOX_MIN[0] - x, 0.0 - y, 1.0 - z
+    az = np.degrees(np.arctan2(dx, dy))
+    el = np.degrees(np.arctan2(dz, np.hypot(dx, dy)))
+    line = DARK + int(np.floor((az - context.mount.turntable_zero_azimuth_deg) / ifov + 0.5))
+    sample = int(np.floor((inst.scan_angle_start_deg - el) / ifov))
+    assert whole["object"][line, sample] == 1
+    assert whole["material"][line, sample] == MATERIALS.index("white_tarp")
+    np.testing.assert_allclose(whole["range_m"][line, sample], np.hypot(np.hypot(dx, dy), dz), rtol=0.02)
+    # Only pixels whose IFOV overlaps the box's angular extent may show it.
+    lines, samples = np.nonzero(whole["object"] == 1)
+    corners = np.array([[cx, cy, cz] for cx in (8.0, 10.0) for cy in (-1.5, 1.5) for cz in (0.0, 2.0)]) - [x, y, z]
+    caz = np.degrees(np.arctan2(corners[:, 0], corners[:, 1]))
+    cel = np.degrees(np.arctan2(corners[:, 2], np.hypot(corners[:, 0], corners[:, 1])))
+    line_az = context.mount.turntable_zero_azimuth_deg + (lines - DARK) * ifov
+    assert np.all(line_az + ifov / 2 >= caz.min()) and np.all(line_az - ifov / 2 <= caz.max())
+    sample_el = inst.scan_angle_start_deg - samples * ifov
+    assert np.all(sample_el >= cel.min()) and np.all(sample_el - ifov <= cel.max())
+
+
+def test_truth_images_and_radiance_are_physical(context, whole):
+    scene = ~context.shutter_closed
+    L = whole["radiance"][scene]
+    assert np.isfinite(L).all() and (L > 0).all()
+    # Sunlit, the white tarp is brighter than grass and dirt in the visible (550 nm band); the box's face
+    # toward the sensor is turned from the sun (scene azimuth ~68 deg, beyond the box) and much darker.
+    b = context.instrument.band_index([550.0])[0]
+    mat, lit = whole["material"][scene], whole["shadow"][scene] == 0
+    white = L[(mat == 2) & lit, b].mean()
+    assert white > max(L[(mat == 0) & lit, b].mean(), L[(mat == 1) & lit, b].mean())
+    assert L[(mat == 2) & (whole["shadow"][scene] == 1), b].mean() < white / 3
+    assert np.all((whole["shadow"][scene] >= 0) & (whole["shadow"][scene] <= 1))
+    F = whole["sky_view"][scene]
+    assert np.all((F >= 0) & (F <= 1))
+    assert np.all(np.isfinite(whole["range_m"][scene]))           # every pixel looks down at the ground
+
+
+def test_calibrating_the_synthetic_counts_recovers_the_rendered_radiance(context, whole):
+    quiet = replace(context, effects=SensorEffects(psf=False, noise=False))
+    counts, saturated = counts_lines(quiet, whole["radiance"], 0, LINES)
+    inst = quiet.instrument
+    cal, flags = calibrate(counts, quiet.shutter_closed, inst.gain, inst.good_bands().astype(int), method="both",
+                           bit_depth=inst.bit_depth)
+    scene = ~quiet.shutter_closed
+    err = np.abs(cal - whole["radiance"])[scene]
+    assert np.all(err <= np.asarray(inst.gain) * (1 + 1e-5))     # within one quantisation step
+    assert not flags.saturated.any()
+
+
+def test_context_rejects_inconsistent_records(context):
+    with pytest.raises(ValueError, match="times_utc/shutter_closed"):
+        replace(context, shutter_closed=context.shutter_closed[:-1])
+    with pytest.raises(ValueError, match="line 16 outside"):
+        render_lines(context, [16])

@@ -1,0 +1,792 @@
+"""Residual attribution: which effect of the library, if any, does the model lack?
+
+Input: the measured counts and the synthetic counts rendered from the model
+(with its own noise realisation), both ``(lines, samples, bands)`` with their
+dark (shutter-closed) lines, and the ``sim.effects.Context`` of the model.
+
+Method (ANCHORS, "Finding what the model lacks"):
+
+1. *Co-register* the open lines by cross-correlating the band-mean images
+   (integer peak, parabolic sub-pixel refinement); reported, and the line shift
+   seeds the ``pose_lag`` fit.
+2. *Whiten* the residual ``measured - model`` with the band covariance of the
+   residual's own dark lines (both noise realisations, ``sim.sensor
+   .covariance_from_dark``), so one whitened residual is one unit of noise.
+   The dark lines stay in every fit: they carry no scene, so an additive
+   signal there is bias, and one only in the open lines is stray light.
+3. For each candidate effect fit its parameters inside their physical bounds
+   (``scipy.optimize.least_squares`` on the whitened residual), score it by
+   BIC on an honest sample size and by spatially blocked 2-fold
+   cross-validation, and add the best one that earns its parameters
+   (``delta_bic > bic_threshold`` AND a held-out improvement AND a chi2/dof
+   gain of at least ``min_chi2_gain``); refit all chosen effects jointly;
+   repeat until chi2/dof is within noise of 1 or nothing earns its place;
+   then drop any chosen effect whose drop-one delta BIC no longer passes.
+   The honest sample size: with ``phi`` the chi2/dof left after the fit and
+   ``A`` the correlation area (integrated autocorrelation along lines times
+   along samples) of that residual, ``delta_bic = delta_SSR / (phi A) - k
+   ln(n / A)``; a residual still full of structure earns little.
+4. *Localised* misfits (objects the model lacks) are found RX-like: the local
+   3 x 3 mean of the whitened residual vectors, its squared norm against the
+   chi-square tail at a family-wise false-alarm rate, hysteresis-grown blobs,
+   each kept if its own delta BIC passes. They are reported with position and
+   mean residual spectrum, masked, and the global selection is redone without
+   them.
+5. The noise scale is tested on the dark lines (measured against the
+   declared covariance, or against the synthetic's dark lines).
+6. What is left is *unexplained* when chi2/dof stays above 1 or the open
+   lines keep a significant mean residual spectrum; it is described by where
+   it lives (lines, samples, bands, material, shutter state) and its spectral
+   shape, never handed to the nearest effect.
+
+The synthetic's noise: an effect that reshapes noise (blur, shift, gain)
+applied to a noisy synthetic also reshapes its noise, which biases a fit
+toward smoothing. Pass ``synthetic_noise`` (the noise the twin was rendered
+with) and effects act on the noise-free synthetic, exactly. Without it the
+expected change of the noise term is subtracted by Monte Carlo and the
+selection threshold is raised by three standard deviations of that term.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage, optimize, stats
+
+from sim.effects import EFFECTS, ORDER, Context, apply_all, linearise, spectral_values
+from sim.sensor import correlated_noise, covariance_from_dark
+
+#: Every effect of the library.
+ALL = tuple(EFFECTS)
+_LAGS = 8
+_Z95 = 1.959963984540054
+
+
+@dataclass
+class AttributionResult:
+    effects: list                 #: [{name, params, ci, delta_bic, ...}] in the order chosen
+    unexplained: dict             #: {flag: bool, description: str}
+    model_counts_after: np.ndarray  #: the synthetic with the chosen effects (and blobs) applied
+    chi2_dof_before: float
+    chi2_dof_after: float
+    diagnostics: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """Everything but the cube, JSON-able."""
+        return {"effects": self.effects, "unexplained": self.unexplained,
+                "chi2_dof_before": self.chi2_dof_before, "chi2_dof_after": self.chi2_dof_after,
+                "diagnostics": self.diagnostics}
+
+
+# --- helpers ---------------------------------------------------------------------------------------------------
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _dark_regions(closed: np.ndarray) -> list[np.ndarray]:
+    open_ = np.flatnonzero(~closed)
+    if len(open_) == 0:
+        return [np.flatnonzero(closed)]
+    regions = [np.flatnonzero(closed[: open_[0]]), open_[-1] + 1 + np.flatnonzero(closed[open_[-1] + 1:])]
+    return [r for r in regions if len(r)]
+
+
+def coregister(measured: np.ndarray, synthetic: np.ndarray, max_shift: int = 8) -> dict:
+    """Shift (lines, samples) [px] that best maps ``synthetic`` onto ``measured``: measured(i) ~ synthetic(i + shift).
+
+    FFT cross-correlation of the mean-removed band-mean images, the integer
+    peak refined by a parabola through its neighbours on each axis.
+    """
+    a = np.asarray(measured, float).mean(axis=2)
+    b = np.asarray(synthetic, float).mean(axis=2)
+    a, b = a - a.mean(), b - b.mean()
+    lines, samples = a.shape
+    fa, fb = np.fft.rfft2(a, (2 * lines, 2 * samples)), np.fft.rfft2(b, (2 * lines, 2 * samples))
+    xc = np.fft.irfft2(fa.conj() * fb, (2 * lines, 2 * samples))  # xc[d] = sum a(i) b(i + d)
+    norm = np.sqrt((a * a).sum() * (b * b).sum()) or 1.0
+    ml, ms = min(max_shift, lines - 1), min(max_shift, samples - 1)
+    dl, ds = np.arange(-ml, ml + 1), np.arange(-ms, ms + 1)
+    window = xc[np.ix_(dl % (2 * lines), ds % (2 * samples))]
+    il, is_ = np.unravel_index(np.argmax(window), window.shape)
+
+    def refine(v, i):
+        if 0 < i < len(v) - 1:
+            den = v[i - 1] - 2 * v[i] + v[i + 1]
+            return 0.5 * (v[i - 1] - v[i + 1]) / den if den < 0 else 0.0
+        return 0.0
+
+    line_shift = dl[il] + refine(window[:, is_], il)
+    sample_shift = ds[is_] + refine(window[il, :], is_)
+    return {"line_shift_px": float(line_shift), "sample_shift_px": float(sample_shift),
+            "peak_correlation": float(window[il, is_] / norm),
+            "zero_shift_correlation": float(xc[0, 0] / norm)}
+
+
+def _corr_area(w: np.ndarray) -> tuple[float, float]:
+    """Integrated autocorrelation length along lines and along samples of a whitened residual (0 where unused)."""
+    total = float((w * w).sum()) or 1.0
+    taus = []
+    for axis in (0, 1):
+        tau = 1.0
+        n = w.shape[axis]
+        for k in range(1, min(_LAGS, n - 1) + 1):
+            a = np.take(w, np.arange(k, n), axis=axis)
+            b = np.take(w, np.arange(0, n - k), axis=axis)
+            rho = float((a * b).sum()) / total
+            if rho <= 0:
+                break
+            tau += 2.0 * rho
+        taus.append(tau)
+    return taus[0], taus[1]
+
+
+@dataclass
+class _Cand:
+    label: str
+    name: str
+    keys: tuple
+    fixed: dict
+    starts: list
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def params(self, x) -> dict:
+        return {**self.fixed, **{k: float(v) for k, v in zip(self.keys, x)}}
+
+
+@dataclass
+class _Fit:
+    cand: _Cand
+    x: np.ndarray
+    cov: np.ndarray | None = None
+    ssr: float = np.inf
+    extra: float = 0.0
+    delta_ssr: float = 0.0
+    delta_bic: float = -np.inf
+    cv_gain: float = float("nan")
+    phi: float = 1.0
+    area: float = 1.0
+
+    @property
+    def pair(self):
+        return (self.cand.name, self.cand.params(self.x))
+
+
+def _candidates(names, ctx: Context, used_open: np.ndarray, line_guess: float) -> list[_Cand]:
+    out = []
+    for name in names:
+        spec = EFFECTS[name]
+        keys = tuple(k for k in spec.bounds)
+        lo = np.array([spec.bounds[k][0] for k in keys])
+        hi = np.array([spec.bounds[k][1] for k in keys])
+        neutral = np.clip([spec.params[k] for k in keys], lo, hi)
+        if name in ("noise", "missing_object"):
+            continue  # tested on the dark lines / localised, not fitted as global parameters
+        if name == "sun_azimuth" and "sun_azimuth" not in ctx.linearisation:
+            continue
+        if name == "specular" and ctx.lobe is None:
+            continue
+        if name == "material_scale":
+            if ctx.material is None:
+                continue
+            sl = ctx.open_lines
+            ids, n = np.unique(ctx.material[sl][used_open[sl]], return_counts=True)
+            for i, c in zip(ids, n):
+                if i < 0 or c < 8:
+                    continue
+                label = ctx.material_names[i] if i < len(ctx.material_names) else str(int(i))
+                out.append(_Cand(f"material_scale[{label}]", name, ("factor",), {"material": int(i)},
+                                 [np.array([1.0])], np.array([0.25]), np.array([4.0])))
+            continue
+        starts = [neutral]
+        if name == "psf":
+            starts = [np.array([s]) for s in (0.3, 0.7, 1.2, 2.0)]
+        elif name == "defocus":
+            starts = [np.array([s, o]) for s in (0.8, 2.0) for o in (0.1, 0.45, 0.75)]
+        elif name == "pose_lag":
+            rate = ctx.line_rate_hz
+            starts = [np.array([np.clip((line_guess + d) / rate, lo[0], hi[0])]) for d in (-0.5, 0.0, 0.5)]
+        out.append(_Cand(name, name, keys, {}, starts, lo, hi))
+    return out
+
+
+# --- the problem -----------------------------------------------------------------------------------------------
+
+
+class _Problem:
+    """The measured cube, the cube effects act on, the whitening and (without the synthetic's noise) a noise probe."""
+
+    def __init__(self, measured, synthetic, ctx, synthetic_noise, seed):
+        self.ctx = ctx
+        self.m = measured
+        self.exact = synthetic_noise is not None
+        self.noise = np.asarray(synthetic_noise, float) if self.exact else None
+        self.base = synthetic - self.noise if self.exact else synthetic
+        closed = ctx.shutter_closed
+        resid = measured - synthetic
+        regions = _dark_regions(closed)
+        self.cov_resid = covariance_from_dark([resid[r] for r in regions])
+        self.cov_synth = covariance_from_dark([synthetic[r] for r in regions])
+        # The inverse of a sample covariance overestimates the true inverse by (n - 1) / (n - p - 2)
+        # (Anderson 2003, sec. 7.2): undo it, or chi2/dof of pure noise sits above 1.
+        n_dark = sum(len(r) for r in regions) * measured.shape[1] - len(regions)
+        bands_ = measured.shape[2]
+        self.cov_resid = self.cov_resid * (n_dark - 1) / max(n_dark - bands_ - 2, 1)
+        chol = np.linalg.cholesky(self.cov_resid)
+        self.wt = np.linalg.inv(chol).T  # row vector r -> r @ wt is whitened
+        lines, samples, bands = measured.shape
+        self.bias = np.broadcast_to(ctx.bias_cube(lines), (lines, samples, bands)).astype(float)
+        if not self.exact:
+            z = correlated_noise((lines, samples, bands), self.cov_synth, np.random.default_rng(seed))
+            self.probe = self.bias + z
+            self.wz2 = ((z @ self.wt) ** 2).sum(axis=2)
+
+    def model(self, chain) -> np.ndarray:
+        out = apply_all(chain, self.base, self.ctx)
+        return out + self.noise if self.exact else out
+
+    def white(self, cube) -> np.ndarray:
+        return cube @ self.wt
+
+    def correction(self, chain, mask) -> tuple[float, float]:
+        """Expected change of the noise term and its standard deviation (0, 0 when exact or additive)."""
+        if self.exact or not any(EFFECTS[n].reshapes_noise for n, _ in chain):
+            return 0.0, 0.0
+        az = apply_all(chain, self.probe, self.ctx) - apply_all(chain, self.bias, self.ctx)
+        d = (self.wz2 - (self.white(az) ** 2).sum(axis=2))[mask]
+        return float(d.sum()), float(np.sqrt(2.0 * d.size) * d.std())
+
+    def ssr(self, chain, mask) -> tuple[float, float, np.ndarray]:
+        w = self.white(self.m - self.model(chain))
+        c, sd = self.correction(chain, mask)
+        return float((w[mask] ** 2).sum() + c), sd, w
+
+
+def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_nfev: int = 60) -> _Fit:
+    """Bounded least squares of ``cand``'s parameters on top of ``chain`` (held fixed), on ``mask`` pixels."""
+    pos = ORDER.index(cand.name)
+    before = [e for e in chain if ORDER.index(e[0]) <= pos]
+    after = [e for e in chain if ORDER.index(e[0]) > pos]
+    pre = apply_all(before, prob.base, prob.ctx)
+    ctx = prob.ctx
+    offset = 10.0 * float(prob.wz2[mask].sum()) if not prob.exact else 0.0
+    reshapes = not prob.exact and EFFECTS[cand.name].reshapes_noise
+    if reshapes:
+        pre_probe = apply_all(before, prob.probe, ctx)
+        pre_bias = apply_all(before, prob.bias, ctx)
+
+    def model(x):
+        p = (cand.name, cand.params(x))
+        out = apply_all(after + [p], pre, ctx) if after else apply_all([p], pre, ctx)
+        return out + prob.noise if prob.exact else out
+
+    def fun(x):
+        r = prob.white(prob.m - model(x))[mask].ravel()
+        if not reshapes:
+            return r
+        p = (cand.name, cand.params(x))
+        az = apply_all(after + [p], pre_probe, ctx) - apply_all(after + [p], pre_bias, ctx)
+        c = float((prob.wz2[mask] - (prob.white(az)[mask] ** 2).sum(axis=-1)).sum())
+        return np.append(r, np.sqrt(max(c + offset, 0.0)))
+
+    # Starts strictly inside the bounds: a start on a bound can stall the trust region there.
+    inset = 0.01 * (cand.hi - cand.lo)
+    starts = [np.clip(x0, cand.lo + inset, cand.hi - inset) for x0 in cand.starts]
+    best = min(starts, key=lambda x0: float((fun(x0) ** 2).sum()))
+    res = optimize.least_squares(fun, best, bounds=(cand.lo, cand.hi), method="trf", x_scale="jac",
+                                 max_nfev=max_nfev)
+    fit = _Fit(cand, res.x)
+    fit.ssr = float((res.fun ** 2).sum()) - offset
+    try:
+        fit.cov = np.linalg.pinv(res.jac.T @ res.jac)
+    except np.linalg.LinAlgError:
+        fit.cov = None
+    return fit
+
+
+def _joint(prob: _Problem, fits: list[_Fit], mask) -> list[_Fit]:
+    """Refit every chosen effect's parameters together (keeps the covariance for the intervals)."""
+    sizes = [len(f.x) for f in fits]
+    x0 = np.concatenate([f.x for f in fits])
+    lo = np.concatenate([f.cand.lo for f in fits])
+    hi = np.concatenate([f.cand.hi for f in fits])
+    offset = 10.0 * float(prob.wz2[mask].sum()) if not prob.exact else 0.0
+
+    def chain(x):
+        out, i = [], 0
+        for f, n in zip(fits, sizes):
+            out.append((f.cand.name, f.cand.params(x[i:i + n])))
+            i += n
+        return out
+
+    def fun(x):
+        ch = chain(x)
+        r = prob.white(prob.m - prob.model(ch))[mask].ravel()
+        if prob.exact:
+            return r
+        c, _ = prob.correction(ch, mask)
+        return np.append(r, np.sqrt(max(c + offset, 0.0)))
+
+    res = optimize.least_squares(fun, x0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=40)
+    cov = np.linalg.pinv(res.jac.T @ res.jac)
+    out, i = [], 0
+    for f, n in zip(fits, sizes):
+        g = dataclasses.replace(f, x=res.x[i:i + n], cov=cov[i:i + n, i:i + n])
+        out.append(g)
+        i += n
+    return out
+
+
+def _folds(shape, mask, block: int) -> list[np.ndarray]:
+    li = (np.arange(shape[0]) // block)[:, None]
+    si = (np.arange(shape[1]) // block)[None, :]
+    checker = ((li + si) % 2).astype(bool)
+    return [mask & ~checker, mask & checker]
+
+
+class _Selector:
+    def __init__(self, prob: _Problem, cands, *, bic_threshold, min_chi2_gain, max_effects, log):
+        self.prob, self.cands = prob, cands
+        self.bic_threshold, self.min_chi2_gain, self.max_effects = bic_threshold, min_chi2_gain, max_effects
+        self.log = log
+
+    def _score(self, fit: _Fit, ssr0: float, mask, k_before: int) -> None:
+        prob = self.prob
+        bands = prob.m.shape[2]
+        n = int(mask.sum()) * bands
+        chain = self.chain + [fit.pair]
+        ssr1, sd, w = prob.ssr(chain, mask)
+        k = len(fit.x)
+        fit.ssr, fit.extra = ssr1, 3.0 * sd
+        fit.delta_ssr = ssr0 - ssr1
+        fit.phi = max(1.0, ssr1 / max(n - k - k_before, 1))
+        tl, ts = _corr_area(np.where(mask[:, :, None], w, 0.0))
+        fit.area = max(1.0, tl * ts)
+        fit.delta_bic = (fit.delta_ssr - fit.extra) / (fit.phi * fit.area) - k * math.log(n / fit.area)
+
+    def _cv(self, fit: _Fit, mask) -> float:
+        """Held-out gain: fit on one half of a checkerboard of blocks, score on the other, both ways."""
+        prob = self.prob
+        block = max(4, min(prob.m.shape[0], prob.m.shape[1]) // 6)
+        gain = 0.0
+        folds = _folds(prob.m.shape[:2], mask, block)
+        for train, test in (folds, folds[::-1]):
+            if not train.any() or not test.any():
+                return float("nan")
+            f = _fit(prob, self.chain, fit.cand, train, max_nfev=30)
+            gain += prob.ssr(self.chain, test)[0] - prob.ssr(self.chain + [f.pair], test)[0]
+        return gain
+
+    def run(self, mask) -> tuple[list[_Fit], list[dict]]:
+        prob = self.prob
+        bands = prob.m.shape[2]
+        n = int(mask.sum()) * bands
+        self.fits: list[_Fit] = []
+        self.chain = []
+        table = []
+        for rnd in range(self.max_effects):
+            k_before = sum(len(f.x) for f in self.fits)
+            ssr0 = prob.ssr(self.chain, mask)[0]
+            chi2 = ssr0 / max(n - k_before, 1)
+            if chi2 <= 1.0 + 3.0 * math.sqrt(2.0 / n):
+                break
+            chosen = {f.cand.label for f in self.fits}
+            scored = []
+            for cand in self.cands:
+                if cand.label in chosen or (cand.name != "material_scale" and cand.name in
+                                            {f.cand.name for f in self.fits}):
+                    continue
+                fit = _fit(prob, self.chain, cand, mask)
+                self._score(fit, ssr0, mask, k_before)
+                scored.append(fit)
+            scored.sort(key=lambda f: -f.delta_bic)
+            winner = None
+            for fit in scored:
+                if fit.delta_bic <= self.bic_threshold or fit.delta_ssr < self.min_chi2_gain * n:
+                    break
+                fit.cv_gain = self._cv(fit, mask)
+                if fit.cv_gain > 0:
+                    winner = fit
+                    break
+            for fit in scored:
+                table.append({"round": rnd, "candidate": fit.cand.label, "params": fit.cand.params(fit.x),
+                              "delta_ssr": fit.delta_ssr, "delta_bic": fit.delta_bic, "cv_gain": fit.cv_gain,
+                              "phi": fit.phi, "corr_area_px": fit.area, "chosen": fit is winner})
+            if winner is None:
+                break
+            self.fits.append(winner)
+            self.fits = _joint(prob, self.fits, mask)
+            self.chain = [f.pair for f in self.fits]
+        self._backward(mask)
+        return self.fits, table
+
+    def _backward(self, mask) -> None:
+        """Drop-one delta BIC of each chosen effect (the others at their joint values); drop those that fail."""
+        prob = self.prob
+        bands = prob.m.shape[2]
+        n = int(mask.sum()) * bands
+        while self.fits:
+            ssr_full, sd_full, w = prob.ssr(self.chain, mask)
+            k_all = sum(len(f.x) for f in self.fits)
+            phi = max(1.0, ssr_full / max(n - k_all, 1))
+            tl, ts = _corr_area(np.where(mask[:, :, None], w, 0.0))
+            area = max(1.0, tl * ts)
+            worst = None
+            for i, f in enumerate(self.fits):
+                rest = [g.pair for j, g in enumerate(self.fits) if j != i]
+                ssr_rest, sd_rest, _ = prob.ssr(rest, mask)
+                extra = 3.0 * max(sd_full, sd_rest)
+                f.delta_ssr = ssr_rest - ssr_full
+                f.delta_bic = (f.delta_ssr - extra) / (phi * area) - len(f.x) * math.log(n / area)
+                f.phi, f.area = phi, area
+                if f.delta_bic <= self.bic_threshold and (worst is None or f.delta_bic < worst.delta_bic):
+                    worst = f
+            if worst is None:
+                return
+            self.fits = [f for f in self.fits if f is not worst]
+            if self.fits:
+                self.fits = _joint(prob, self.fits, mask)
+            self.chain = [f.pair for f in self.fits]
+
+
+# --- localised misfits -----------------------------------------------------------------------------------------
+
+
+def _blobs(w: np.ndarray, resid_counts: np.ndarray, ctx: Context, valid: np.ndarray, phi: float,
+           bic_threshold: float, pfa: float = 0.01) -> list[dict]:
+    """Compact groups of pixels whose whitened residual vectors stand out of the noise (open lines only)."""
+    sl = ctx.open_lines
+    bands = w.shape[2]
+    wo = np.where(valid[sl][:, :, None], w[sl], 0.0)
+    local = ndimage.uniform_filter(wo, size=(3, 3, 1), mode="constant") * 3.0  # unit variance per component
+    q = (local ** 2).sum(axis=2) / phi
+    n_pix = int(valid[sl].sum())
+    if n_pix == 0:
+        return []
+    hi = q > stats.chi2.isf(pfa / n_pix, bands)
+    lo = q > stats.chi2.isf(0.05, bands)
+    labels, count = ndimage.label(lo, structure=np.ones((3, 3)))
+    keep = np.unique(labels[hi & (labels > 0)])
+    out = []
+    n_all = int(valid.sum()) * bands
+    for lab in keep:
+        comp = (labels == lab) & valid[sl]
+        area = int(comp.sum())
+        if area == 0 or area > 0.1 * n_pix:
+            continue
+        mean_w = wo[comp].mean(axis=0)
+        delta_ssr = area * float(mean_w @ mean_w)
+        k = bands + 3
+        delta_bic = delta_ssr / phi - k * math.log(n_all)
+        if delta_bic <= bic_threshold:
+            continue
+        ls, ss = np.nonzero(comp)
+        ls = ls + sl.start
+        spectrum = resid_counts[sl][comp].mean(axis=0)
+        mask = np.zeros(valid.shape, bool)
+        mask[sl] = comp
+        out.append({"mask": mask, "spectrum": spectrum, "delta_bic": delta_bic,
+                    "line": float(ls.mean()), "sample": float(ss.mean()), "area_px": area,
+                    "lines": [int(ls.min()), int(ls.max())], "samples": [int(ss.min()), int(ss.max())]})
+    return out
+
+
+def _noise_test(prob: _Problem, measured, ctx, bic_threshold) -> dict | None:
+    regions = _dark_regions(ctx.shutter_closed)
+    cov_m = covariance_from_dark([measured[r] for r in regions])
+    bands = measured.shape[2]
+    n_m = sum(len(r) for r in regions) * measured.shape[1] - len(regions)
+    if ctx.noise_covariance is not None:
+        ref, n_eff, against = np.asarray(ctx.noise_covariance, float), n_m, "declared"
+    else:
+        ref, n_eff, against = prob.cov_synth, n_m / 2.0, "synthetic dark lines"
+    t = float(np.trace(np.linalg.solve(ref, cov_m))) / bands  # MLE of scale^2 in cov_m = scale^2 ref
+    dlogl = 0.5 * n_eff * bands * (t - 1.0 - math.log(t))
+    delta_bic = 2.0 * dlogl - math.log(n_eff * bands)
+    se = t * math.sqrt(2.0 / (n_eff * bands))
+    return {"scale": math.sqrt(t), "ci": [math.sqrt(max(t - _Z95 * se, 0.0)), math.sqrt(t + _Z95 * se)],
+            "delta_bic": delta_bic, "against": against,
+            "variance_ratio_by_band": (np.diag(cov_m) / np.diag(ref)).tolist()}
+
+
+# --- diagnostics -----------------------------------------------------------------------------------------------
+
+
+def _edge_distance(material: np.ndarray) -> np.ndarray:
+    edge = np.zeros(material.shape, bool)
+    edge[1:] |= material[1:] != material[:-1]
+    edge[:-1] |= material[1:] != material[:-1]
+    edge[:, 1:] |= material[:, 1:] != material[:, :-1]
+    edge[:, :-1] |= material[:, 1:] != material[:, :-1]
+    return ndimage.distance_transform_edt(~edge) if edge.any() else np.full(material.shape, np.inf)
+
+
+def _diagnostics(resid: np.ndarray, w: np.ndarray, prob: _Problem, ctx: Context, valid: np.ndarray) -> dict:
+    """chi2/dof of one residual by band, line, sample, shutter state, material, edge distance and range."""
+    closed = ctx.shutter_closed
+    var = np.diag(prob.cov_resid)
+    e = np.where(valid[:, :, None], w * w, np.nan)  # whitened squares, mean 1 under noise
+    ev = np.where(valid[:, :, None], resid * resid / var, np.nan)  # per-band, band-normalised
+    open_ = ~closed
+    out = {"chi2_dof_by_band": np.nanmean(ev[open_], axis=(0, 1)),
+           "chi2_dof_by_line": np.nanmean(e, axis=(1, 2)),
+           "chi2_dof_by_sample": np.nanmean(e[open_], axis=(0, 2)),
+           "chi2_dof_open": float(np.nanmean(e[open_])) if open_.any() else None,
+           "chi2_dof_closed": float(np.nanmean(e[closed])) if closed.any() else None,
+           "mean_residual_open_counts": np.nanmean(np.where(valid[:, :, None], resid, np.nan)[open_], axis=(0, 1)),
+           "mean_residual_closed_counts": (np.nanmean(np.where(valid[:, :, None], resid, np.nan)[closed],
+                                                      axis=(0, 1)) if closed.any() else None)}
+    pix = np.nanmean(e, axis=2)
+    sl = ctx.open_lines
+    if ctx.material is not None:
+        mats = {}
+        for i in np.unique(ctx.material[sl]):
+            m = (ctx.material[sl] == i) & valid[sl]
+            if i >= 0 and m.any():
+                name = ctx.material_names[i] if i < len(ctx.material_names) else str(int(i))
+                mats[name] = float(pix[sl][m].mean())
+        out["chi2_dof_by_material"] = mats
+        dist = _edge_distance(ctx.material[sl])
+        bins = {"0-1px": dist <= 1, "1-2px": (dist > 1) & (dist <= 2), "2-4px": (dist > 2) & (dist <= 4),
+                ">4px": dist > 4}
+        out["chi2_dof_by_edge_distance"] = {k: float(pix[sl][b & valid[sl]].mean()) if (b & valid[sl]).any()
+                                            else None for k, b in bins.items()}
+    if ctx.range_m is not None:
+        r = np.asarray(ctx.range_m, float)[sl]
+        edges = np.nanpercentile(r, [0, 25, 50, 75, 100])
+        out["chi2_dof_by_range"] = {f"{edges[i]:.1f}-{edges[i + 1]:.1f}m":
+                                    float(pix[sl][(r >= edges[i]) & (r <= edges[i + 1]) & valid[sl]].mean())
+                                    for i in range(4)}
+    return out
+
+
+def _rms(resid, ctx, valid, gain=None) -> dict:
+    """RMS of the residual over the open valid pixels, overall and by band (counts, or radiance with ``gain``)."""
+    closed = ctx.shutter_closed
+    r = resid
+    if gain is not None:
+        # calibrated radiance: each cube's bias is its dark lines' mean, so the residual's is subtracted
+        r = gain * (resid - resid[closed].mean(axis=(0, 1)))
+    x = r[~closed][valid[~closed]]
+    return {"rms": float(np.sqrt((x * x).mean())), "rms_by_band": np.sqrt((x * x).mean(axis=0))}
+
+
+def _spectral_shape(spectrum: np.ndarray, wavelength: np.ndarray) -> str:
+    x = np.asarray(wavelength, float)
+    x = (x - x.mean()) / (np.ptp(x) or 1.0)
+    total = float(((spectrum - spectrum.mean()) ** 2).sum())
+    if total == 0 or len(x) < 4:
+        return "flat"
+    fit = np.polyval(np.polyfit(x, spectrum, 2), x)
+    smooth = 1.0 - float(((spectrum - fit) ** 2).sum()) / total
+    if smooth > 0.8:
+        return "smooth in wavelength"
+    sign_changes = int((np.diff(np.sign(spectrum - fit)) != 0).sum())
+    return f"structured band to band ({sign_changes} sign changes about a smooth trend, {smooth:.0%} smooth)"
+
+
+def _where(profile: np.ndarray, offset: int = 0) -> str:
+    p = np.nan_to_num(np.asarray(profile, float) - 1.0, nan=0.0)
+    if p.max() <= 0:
+        return "nowhere in particular"
+    idx = np.flatnonzero(p >= 0.5 * p.max())
+    return f"{idx.min() + offset}-{idx.max() + offset}"
+
+
+def _unexplained(w_after, resid_after, prob, ctx, valid, n_params, diag_after) -> dict:
+    closed = ctx.shutter_closed
+    bands = w_after.shape[2]
+    open_valid = valid & ~closed[:, None]
+    n = int(valid.sum()) * bands
+    chi2 = float((w_after[valid] ** 2).sum()) / max(n - n_params, 1)
+    tol = max(0.02, 5.0 * math.sqrt(2.0 / n))
+    wo = w_after[open_valid]
+    mean_w = wo.mean(axis=0)
+    z2 = len(wo) * float(mean_w @ mean_w)
+    z2_limit = stats.chi2.isf(1e-6, bands) * max(1.0, chi2)
+    flag = chi2 > 1.0 + tol or z2 > z2_limit
+    if not flag:
+        return {"flag": False, "description": f"chi2/dof {chi2:.3f} is within noise of 1; no mean residual "
+                                              f"spectrum beyond noise in the open lines"}
+    spectrum = resid_after[open_valid].mean(axis=0)
+    by_band = np.asarray(diag_after["chi2_dof_by_band"], float)
+    top = np.argsort(-np.nan_to_num(by_band))[:3]
+    parts = [f"chi2/dof {chi2:.3f} after the chosen effects (open lines {diag_after['chi2_dof_open']:.3f}, "
+             f"dark lines {diag_after['chi2_dof_closed']:.3f})" if diag_after["chi2_dof_closed"] is not None
+             else f"chi2/dof {chi2:.3f} after the chosen effects"]
+    parts.append(f"excess largest in lines {_where(diag_after['chi2_dof_by_line'])}, "
+                 f"samples {_where(diag_after['chi2_dof_by_sample'])}, bands at "
+                 + ", ".join(f"{ctx.wavelength_nm[i]:.0f} nm" for i in top))
+    mats = diag_after.get("chi2_dof_by_material")
+    if mats:
+        worst = max(mats, key=mats.get)
+        parts.append(f"material with the most excess: {worst} (chi2/dof {mats[worst]:.2f})")
+    if z2 > z2_limit:
+        parts.append(f"mean residual spectrum over the open lines {np.round(spectrum, 2).tolist()} counts, "
+                     + _spectral_shape(spectrum, ctx.wavelength_nm))
+    else:
+        parts.append("no significant mean spectrum: the misfit changes sign across the scene")
+    return {"flag": True, "description": "; ".join(parts), "mean_spectrum_counts": spectrum.tolist(),
+            "chi2_dof": chi2}
+
+
+# --- entry point -----------------------------------------------------------------------------------------------
+
+
+def _ci(fit: _Fit) -> dict:
+    sd = np.sqrt(np.clip(np.diag(fit.cov), 0, None) * fit.phi * fit.area) if fit.cov is not None else \
+        np.full(len(fit.x), np.inf)
+    return {k: [float(max(fit.cand.lo[i], fit.x[i] - _Z95 * sd[i])), float(min(fit.cand.hi[i], fit.x[i] + _Z95 * sd[i]))]
+            for i, k in enumerate(fit.cand.keys)}
+
+
+def _effect_entry(fit: _Fit, ctx: Context) -> dict:
+    params = fit.cand.params(fit.x)
+    if "material" in params:
+        i = params["material"]
+        params["material"] = ctx.material_names[i] if i < len(ctx.material_names) else str(i)
+    entry = {"name": fit.cand.name, "params": params, "ci": _ci(fit), "delta_bic": fit.delta_bic,
+             "delta_ssr": fit.delta_ssr, "cv_gain": fit.cv_gain}
+    spec = EFFECTS[fit.cand.name]
+    spectral = [k for k in spec.params if f"{k}_p1" in spec.params]
+    if spectral:
+        entry["per_band"] = {k: spectral_values(params, k, ctx.wavelength_nm).tolist() for k in spectral}
+    return entry
+
+
+def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL, rerender=None, seed: int = 0,
+              synthetic_noise=None, valid=None, bic_threshold: float = 10.0, min_chi2_gain: float = 0.002,
+              max_effects: int = 6, rerender_step: dict | None = None) -> AttributionResult:
+    """Find the effects of the library that the model lacks, or report the residual as unexplained.
+
+    ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
+    counts, dark lines included. ``candidates``: effect names to consider.
+    ``rerender(name, params) -> counts cube``: the model re-rendered with a
+    scene effect (same noise seed), used to linearise ``sun_azimuth`` and to
+    check that linearisation at the fitted value. ``synthetic_noise``: the
+    noise [counts] the synthetic was rendered with (recommended: unbiased fits
+    of blur and shifts). ``valid``: ``(lines, samples)`` pixels to use.
+    ``min_chi2_gain``: an effect must lower chi2/dof by at least this much.
+    """
+    m = np.asarray(measured_counts, np.float64)
+    s = np.asarray(synthetic_counts, np.float64)
+    if m.shape != s.shape or m.ndim != 3:
+        raise ValueError(f"measured {m.shape} and synthetic {s.shape} must be the same (lines, samples, bands)")
+    unknown = [c for c in candidates if c not in EFFECTS]
+    if unknown:
+        raise ValueError(f"candidates: {unknown[0]!r} is not one of {', '.join(EFFECTS)}")
+    closed = ctx.shutter_closed
+    if closed.shape != (m.shape[0],):
+        raise ValueError(f"ctx.shutter_closed: {closed.shape} for {m.shape[0]} lines")
+    valid = np.ones(m.shape[:2], bool) if valid is None else np.asarray(valid, bool)
+    valid = valid & np.isfinite(m).all(axis=2) & np.isfinite(s).all(axis=2)
+    sl = ctx.open_lines
+    coreg = coregister(m[sl], s[sl])
+    diagnostics = {"coregistration": coreg}
+
+    linear_checks = {}
+    if rerender is not None and "sun_azimuth" in candidates:
+        step = (rerender_step or {}).get("sun_azimuth", 2.0)
+        ctx = dataclasses.replace(ctx, linearisation={**ctx.linearisation,
+                                                      "sun_azimuth": linearise("sun_azimuth", rerender, step)})
+    prob = _Problem(m, s, ctx, synthetic_noise, seed)
+    bands = m.shape[2]
+    cands = _candidates(candidates, ctx, valid, coreg["line_shift_px"])
+    table = []
+    selector = _Selector(prob, cands, bic_threshold=bic_threshold, min_chi2_gain=min_chi2_gain,
+                         max_effects=max_effects, log=table)
+
+    ssr_before, _, w_before = prob.ssr([], valid)
+    n_all = int(valid.sum()) * bands
+    chi2_before = ssr_before / n_all
+
+    used = valid.copy()
+    fits, t = selector.run(used)
+    table += t
+    blobs = []
+    if "missing_object" in candidates:
+        for _ in range(2):
+            chain = [f.pair for f in fits]
+            model = prob.model(chain)
+            w = prob.white(m - model)
+            phi = max(1.0, float((w[used] ** 2).mean()))
+            found = _blobs(w, m - model, ctx, used, phi, bic_threshold)
+            if not found:
+                break
+            blobs += found
+            for b in found:
+                used &= ~ndimage.binary_dilation(b["mask"], iterations=2)
+            fits, t = selector.run(used)
+            table += t
+
+    chain = [f.pair for f in fits]
+    model_after = prob.model(chain)
+    for b in blobs:
+        model_after[b["mask"]] += b["spectrum"]
+    w_after = prob.white(m - model_after)
+    ssr_after = float((w_after[valid] ** 2).sum()) + prob.correction(chain, valid)[0]
+    k_total = sum(len(f.x) for f in fits) + len(blobs) * (bands + 3)
+    chi2_after = ssr_after / max(n_all - k_total, 1)
+
+    effects = [_effect_entry(f, ctx) for f in fits]
+    for b in blobs:
+        effects.append({"name": "missing_object",
+                        "params": {"line": b["line"], "sample": b["sample"], "area_px": b["area_px"],
+                                   "radius_px": math.sqrt(b["area_px"] / math.pi)},
+                        "ci": {"line": [float(b["lines"][0]), float(b["lines"][1])],
+                               "sample": [float(b["samples"][0]), float(b["samples"][1])]},
+                        "delta_bic": b["delta_bic"], "spectrum_counts": b["spectrum"].tolist(),
+                        "sign": "brighter" if b["spectrum"].mean() > 0 else "darker"})
+    if "noise" in candidates:
+        nt = _noise_test(prob, m, ctx, bic_threshold)
+        diagnostics["noise_test"] = nt
+        lo, hi = EFFECTS["noise"].bounds["scale"]
+        if nt["delta_bic"] > bic_threshold and lo <= nt["scale"] <= hi:
+            effects.append({"name": "noise", "params": {"scale": nt["scale"]}, "ci": {"scale": nt["ci"]},
+                            "delta_bic": nt["delta_bic"], "against": nt["against"]})
+
+    if "sun_azimuth" in ctx.linearisation and rerender is not None:
+        for f in fits:
+            if f.cand.name == "sun_azimuth" and f.x[0] != 0:
+                exact = np.asarray(rerender("sun_azimuth", {"d_phi_deg": float(f.x[0])}), float) - s
+                lin = float(f.x[0]) * ctx.linearisation["sun_azimuth"]
+                linear_checks["sun_azimuth"] = {
+                    "relative_error": float(np.linalg.norm(exact - lin) / (np.linalg.norm(exact) or 1.0))}
+    if linear_checks:
+        diagnostics["linearisation_check"] = linear_checks
+
+    resid_before, resid_after = m - s, m - model_after
+    diag_before = _diagnostics(resid_before, w_before, prob, ctx, valid)
+    diag_after = _diagnostics(resid_after, w_after, prob, ctx, valid)
+    unexplained = _unexplained(w_after, resid_after, prob, ctx, valid, k_total, diag_after)
+    cov = prob.cov_resid
+    diagnostics.update({
+        "before": diag_before, "after": diag_after, "candidates": table,
+        "rms_counts_before": _rms(resid_before, ctx, valid), "rms_counts_after": _rms(resid_after, ctx, valid),
+        "rms_radiance_before": _rms(resid_before, ctx, valid, ctx.gain),
+        "rms_radiance_after": _rms(resid_after, ctx, valid, ctx.gain),
+        "noise_floor_counts": float(np.sqrt(np.diag(cov).mean())),
+        "noise_floor_radiance": float(np.sqrt((ctx.gain ** 2 * np.diag(cov)).mean())),
+        "n_samples": n_all, "exact_noise": prob.exact,
+        "blobs_masked_px": int((valid & ~used).sum()),
+    })
+    return AttributionResult(effects=_jsonable(effects), unexplained=_jsonable(unexplained),
+                             model_counts_after=model_after, chi2_dof_before=float(chi2_before),
+                             chi2_dof_after=float(chi2_after), diagnostics=_jsonable(diagnostics))
