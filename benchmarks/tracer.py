@@ -25,7 +25,7 @@ from sim.scene.config import SceneConfig
 from sim.tracer import Tracer
 
 SENSOR = np.array([-30.5, -0.5, 16.46])
-TRANSMITTING = {"tree_needle": 0.2, "pine_top": 0.2, "deciduous_leaf": 0.4, "grass": 0.3}
+TRANSMITTING = {"conifer_needle": 0.2, "pine_top": 0.2, "deciduous_leaf": 0.4, "grass_blade": 0.3}
 
 
 def best_of(fn, repeat=3):

@@ -210,6 +210,7 @@ def _build() -> dict[str, Material]:
              "black polyethylene tarp, carbon black (glossy: thesis sec. 4.1)", 0.05, 0.15)
     man_made("humvee_green", {350: 0.04, 450: 0.05, 550: 0.085, 600: 0.07, 650: 0.06, 700: 0.09, 750: 0.25, 800: 0.36,
                               900: 0.40, 1100: 0.42}, "CARC green 383-like matte paint, IR-reflective", 0.02, 0.30)
+    man_made("tire", {350: 0.030, 700: 0.035, 1100: 0.045}, "carbon-black rubber tyre", 0.03, 0.25)
     man_made("humvee_tan", {350: 0.06, 400: 0.08, 500: 0.15, 600: 0.30, 700: 0.38, 800: 0.45, 1100: 0.50},
              "CARC tan 686-like matte paint", 0.02, 0.30)
     man_made("humvee_black", {350: 0.04, 700: 0.05, 800: 0.08, 1100: 0.10}, "camouflage black matte paint", 0.02, 0.30)

@@ -469,9 +469,17 @@ class _Selector:
 # --- localised misfits -----------------------------------------------------------------------------------------
 
 
-def _blobs(w: np.ndarray, resid_counts: np.ndarray, ctx: Context, valid: np.ndarray, phi: float,
+def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, phi: float,
            bic_threshold: float, pfa: float = 0.01) -> list[dict]:
-    """Compact groups of pixels whose whitened residual vectors stand out of the noise (open lines only)."""
+    """Compact groups of pixels whose whitened residual vectors stand out of the noise (open lines only).
+
+    Each group is explained either as an object *occluding* the scene (one
+    counts spectrum replacing the model's) or as light *added* to it (one
+    residual spectrum on top), whichever fits better; its pixels are those
+    that fit better with the object than without (three reassignments).
+    """
+    m = prob.m
+    w = prob.white(m - model)
     sl = ctx.open_lines
     bands = w.shape[2]
     wo = np.where(valid[sl][:, :, None], w[sl], 0.0)
@@ -482,28 +490,52 @@ def _blobs(w: np.ndarray, resid_counts: np.ndarray, ctx: Context, valid: np.ndar
         return []
     hi = q > stats.chi2.isf(pfa / n_pix, bands)
     lo = q > stats.chi2.isf(0.05, bands)
-    labels, count = ndimage.label(lo, structure=np.ones((3, 3)))
+    labels, _ = ndimage.label(lo, structure=np.ones((3, 3)))
     keep = np.unique(labels[hi & (labels > 0)])
-    out = []
     n_all = int(valid.sum()) * bands
+    noise = prob.noise if prob.exact else 0.0
+    # Without the synthetic's noise, a replaced pixel loses that noise: its expected whitened share.
+    dropped = 0.0 if prob.exact else float(np.trace(prob.wt.T @ prob.cov_synth @ prob.wt))
+    base_ss = (w ** 2).sum(axis=2)
+    out = []
     for lab in keep:
-        comp = (labels == lab) & valid[sl]
-        area = int(comp.sum())
-        if area == 0 or area > 0.1 * n_pix:
+        comp = np.zeros(valid.shape, bool)
+        comp[sl] = (labels == lab) & valid[sl]
+        if not comp.any() or comp.sum() > 0.1 * n_pix:
             continue
-        mean_w = wo[comp].mean(axis=0)
-        delta_ssr = area * float(mean_w @ mean_w)
-        k = bands + 3
-        delta_bic = delta_ssr / phi - k * math.log(n_all)
+        region = ndimage.binary_dilation(comp, iterations=2) & valid & ~ctx.shutter_closed[:, None]
+        best = None
+        for kind in ("occluding", "added"):
+            member = comp.copy()
+            for _ in range(3):
+                if not member.any():
+                    break
+                if kind == "occluding":
+                    spec = (m - noise)[member].mean(axis=0) if prob.exact else m[member].mean(axis=0)
+                    alt = np.where(region[:, :, None], spec + noise, model)
+                    extra = dropped
+                else:
+                    spec = (m - model)[member].mean(axis=0)
+                    alt = np.where(region[:, :, None], model + spec, model)
+                    extra = 0.0
+                alt_ss = (prob.white(m - alt) ** 2).sum(axis=2) + extra
+                member = region & (alt_ss < base_ss)
+            if not member.any():
+                continue
+            delta = float((base_ss - alt_ss)[member].sum())
+            if best is None or delta > best[0]:
+                best = (delta, kind, spec, member)
+        if best is None:
+            continue
+        delta_ssr, kind, spec, member = best
+        delta_bic = delta_ssr / phi - (bands + 3) * math.log(n_all)
         if delta_bic <= bic_threshold:
             continue
-        ls, ss = np.nonzero(comp)
-        ls = ls + sl.start
-        spectrum = resid_counts[sl][comp].mean(axis=0)
-        mask = np.zeros(valid.shape, bool)
-        mask[sl] = comp
-        out.append({"mask": mask, "spectrum": spectrum, "delta_bic": delta_bic,
-                    "line": float(ls.mean()), "sample": float(ss.mean()), "area_px": area,
+        ls, ss = np.nonzero(member)
+        bias = ctx.bias_cube(m.shape[0])[ls, 0].mean(axis=0) if ctx.bias.ndim == 2 else ctx.bias
+        out.append({"mask": member, "kind": kind, "counts": spec, "delta_bic": delta_bic,
+                    "spectrum": (ctx.gain * (spec - bias) if kind == "occluding" else ctx.gain * spec),
+                    "line": float(ls.mean()), "sample": float(ss.mean()), "area_px": int(member.sum()),
                     "lines": [int(ls.min()), int(ls.max())], "samples": [int(ss.min()), int(ss.max())]})
     return out
 
@@ -725,9 +757,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
         for _ in range(2):
             chain = [f.pair for f in fits]
             model = prob.model(chain)
-            w = prob.white(m - model)
-            phi = max(1.0, float((w[used] ** 2).mean()))
-            found = _blobs(w, m - model, ctx, used, phi, bic_threshold)
+            phi = max(1.0, float((prob.white(m - model)[used] ** 2).sum()) / max(used.sum() * bands, 1))
+            found = _blobs(prob, model, ctx, used, phi, bic_threshold)
             if not found:
                 break
             blobs += found
@@ -738,8 +769,12 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
 
     chain = [f.pair for f in fits]
     model_after = prob.model(chain)
+    model_after_base = model_after.copy()
     for b in blobs:
-        model_after[b["mask"]] += b["spectrum"]
+        if b["kind"] == "occluding":
+            model_after[b["mask"]] = b["counts"] + (prob.noise[b["mask"]] if prob.exact else 0.0)
+        else:
+            model_after[b["mask"]] += b["counts"]
     w_after = prob.white(m - model_after)
     ssr_after = float((w_after[valid] ** 2).sum()) + prob.correction(chain, valid)[0]
     k_total = sum(len(f.x) for f in fits) + len(blobs) * (bands + 3)
@@ -752,8 +787,10 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
                                    "radius_px": math.sqrt(b["area_px"] / math.pi)},
                         "ci": {"line": [float(b["lines"][0]), float(b["lines"][1])],
                                "sample": [float(b["samples"][0]), float(b["samples"][1])]},
-                        "delta_bic": b["delta_bic"], "spectrum_counts": b["spectrum"].tolist(),
-                        "sign": "brighter" if b["spectrum"].mean() > 0 else "darker"})
+                        "delta_bic": b["delta_bic"], "kind": b["kind"],
+                        "spectrum_radiance": b["spectrum"].tolist(),
+                        "contrast_counts": (b["counts"] - model_after_base[b["mask"]].mean(axis=0)).tolist()
+                        if b["kind"] == "occluding" else b["counts"].tolist()})
     if "noise" in candidates:
         nt = _noise_test(prob, m, ctx, bic_threshold)
         diagnostics["noise_test"] = nt

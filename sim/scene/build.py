@@ -145,14 +145,14 @@ def build_scene(cfg: SceneConfig, *, include_truth_only: bool = False, seed: int
         dirt |= (MX >= lo[0]) & (MX <= hi[0]) & (MY >= lo[1]) & (MY <= hi[1])
     dirt_map = grass_dirt_map(dirt, px_m, cfg.maps.transition_m, mc.feature_m,
                               np.random.default_rng([seed, mc.seed, 1]))
-    mm = asm.add_material_map("terrain", MaterialImage(dirt_map.astype(np.int32), ("grass", "dirt"), mc))
+    mm = asm.add_material_map("terrain", MaterialImage(dirt_map.astype(np.int32), ("grass_canopy", "dirt"), mc))
     tcfg, bcfg = cfg.maps.texture, cfg.maps.bump
     tmap = asm.add_map("texture", "terrain", texture_zscores(tcfg, width / (tcfg.repeat[0] * tcfg.cols),
                                                               np.random.default_rng([seed, tcfg.seed, 2])), tcfg)
     bh = bump_heights(bcfg, width / (bcfg.repeat[0] * bcfg.cols), np.random.default_rng([seed, bcfg.seed, 3]))
     bmap = asm.add_map("bump", "terrain", bump_gradient(bh, bcfg.wrap == "tile"), bcfg)
     V, F, U = dem_mesh(z, tc)
-    asm.add(Part(V, F, U, ("grass",), np.zeros(len(F), np.int64)), "terrain", "terrain", mm, tmap, bmap)
+    asm.add(Part(V, F, U, ("grass_canopy",), np.zeros(len(F), np.int64)), "terrain", "terrain", mm, tmap, bmap)
     V, F, U = plate_mesh(tc)
     asm.add(Part.of(V, F, U, tc.extension_material), "terrain_extension", "terrain")
 

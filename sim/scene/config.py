@@ -52,7 +52,7 @@ class TerrainConfig:
     origin_m: tuple[float, float] = field(default=(-30.0, -43.0), metadata={"units": "m, scene x, y of the lower-left pixel"})
     border_taper_m: float = field(default=5.0, metadata={"min": 0.0, "units": "m, grey falls to 0 at the border"})
     extension_m: float = field(default=1000.0, metadata={"min": 0.0, "units": "m, half-size of the flat plate"})
-    extension_material: str = "grass"
+    extension_material: str = "grass_canopy"
     hill: HillConfig = HillConfig()
 
 
@@ -107,7 +107,7 @@ class GrassConfig:
     width_m: float = field(default=0.012, metadata={"min": 0.0, "units": "m"})
     lean_deg: float = field(default=25.0, metadata={"min": 0.0, "max": 80.0, "units": "deg"})
     min_terrain_z_m: float = field(default=0.15, metadata={"units": "m: grass grows where the hill is"})
-    material: str = "grass"
+    material: str = "grass_blade"
 
 
 @dataclass(frozen=True)
@@ -157,7 +157,7 @@ class ConiferModel:
     clusters: int = field(default=4, metadata={"min": 1, "units": "needle clusters per branch"})
     cluster_m: float = field(default=0.35, metadata={"min": 0.01, "units": "m, size of a needle cluster"})
     top_fraction: float = field(default=0.25, metadata={"min": 0.0, "max": 1.0, "units": "crown top made of pine_top"})
-    needle_material: str = "tree_needle"
+    needle_material: str = "conifer_needle"
     top_material: str = "pine_top"
     bark_material: str = "bark"
 

@@ -21,7 +21,7 @@ DEFAULT_SIZE = {
     "building": (20.0, 15.0, 8.0),
 }
 DEFAULT_MATERIAL = {
-    "shed": "shed_wall", "humvee": "humvee_paint", "camo_net": "camo_net", "tarp": "black_tarp",
+    "shed": "shed_wall", "humvee": "humvee_green", "camo_net": "camo_net", "tarp": "black_tarp",
     "panel": "panel_gray", "weather_station": "metal", "roller": "metal", "generator": "metal",
     "blackbody": "panel_black", "flag": "flag_red", "rock": "rock", "building": "concrete",
 }
@@ -37,8 +37,8 @@ def _shed(size, mat, rng) -> Pieces:
     y0, y1 = -W / 3, 2 * W / 3
     walls = box((L, W, H), mat, center=(L / 2, (y0 + y1) / 2, H / 2))
     ridge, o = H + 0.35 * L, 0.3
-    roof = merge([quad([(-o, y0 - o, H - 0.1), (-o, y1 + o, H - 0.1), (L / 2, y1 + o, ridge), (L / 2, y0 - o, ridge)], "shingle", 2, 2),
-                  quad([(L + o, y1 + o, H - 0.1), (L + o, y0 - o, H - 0.1), (L / 2, y0 - o, ridge), (L / 2, y1 + o, ridge)], "shingle", 2, 2)])
+    roof = merge([quad([(-o, y0 - o, H - 0.1), (-o, y1 + o, H - 0.1), (L / 2, y1 + o, ridge), (L / 2, y0 - o, ridge)], "shingle_roof", 2, 2),
+                  quad([(L + o, y1 + o, H - 0.1), (L + o, y0 - o, H - 0.1), (L / 2, y0 - o, ridge), (L / 2, y1 + o, ridge)], "shingle_roof", 2, 2)])
     gables = merge([Part.of([(0, y, H), (L, y, H), (L / 2, y, ridge)], [(0, 1, 2)], None, mat) for y in (y0, y1)])
     door = quad([(-0.01, -0.85, 0.0), (-0.01, 0.1, 0.0), (-0.01, 0.1, 2.0), (-0.01, -0.85, 2.0)], mat)
     handle = box((0.05, 0.12, 0.04), "metal", center=(-0.04, 0.0, 1.0))

@@ -104,7 +104,7 @@ def test_microscene_builds_with_all_named_objects_and_truth_only_excluded(micros
     assert len(model.face_material) == len(model.face_object) == len(model.face_group) == model.n_triangles
     # The net's material map has NULL holes; the terrain's has grass and dirt.
     assert any((model.material_maps.data < 0).tolist())
-    assert {"grass", "dirt", "tree_needle", "pine_top", "shingle", "camo_net"} <= set(model.material_names)
+    assert {"grass_canopy", "grass_blade", "dirt", "conifer_needle", "pine_top", "shingle_roof", "camo_net"} <= set(model.material_names)
 
 
 def test_microscene_lies_in_misi_field_of_regard(microscene):

@@ -115,7 +115,7 @@ def test_mapstack_lookup_tile_and_clamp_out_of_range():
 def test_sun_visibility_multiplies_leaf_transmittance_and_stops_at_opaque():
     leaf1 = plane_z(1.0, 0.5, "deciduous_leaf")
     leaf2 = plane_z(2.0, 0.5, "deciduous_leaf")
-    roof = quad([(2, -0.5, 1.0), (3, -0.5, 1.0), (3, 0.5, 1.0), (2, 0.5, 1.0)], "shingle")
+    roof = quad([(2, -0.5, 1.0), (3, -0.5, 1.0), (3, 0.5, 1.0), (2, 0.5, 1.0)], "shingle_roof")
     floor = plane_z(0.0, 10.0, "dirt")
     s = scene_from_parts([(leaf1, "l1", "tree", None), (leaf2, "l2", "tree", None), (roof, "roof", "shed", None),
                           (floor, "floor", "terrain", None)])
@@ -132,7 +132,7 @@ def test_sun_visibility_multiplies_leaf_transmittance_and_stops_at_opaque():
 
 def test_background_sampler_returns_hits_of_cosine_rays():
     s = scene_from_parts([(plane_z(0.0, 50.0, "dirt"), "floor", "terrain", None),
-                          (plane_z(3.0, 50.0, "shingle"), "ceiling", "shed", None)])
+                          (plane_z(3.0, 50.0, "shingle_roof"), "ceiling", "shed", None)])
     D, h = Tracer(s).background(np.array([[0, 0, 0.0]]), np.array([[0, 0, 1.0]]), 500, np.random.default_rng(3))
     assert D.shape == (1, 500, 3) and np.all(D[..., 2] > 0)
     assert {s.object_names[o] for o in h.object[h.hit]} == {"ceiling"}

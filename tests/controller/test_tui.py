@@ -1,0 +1,91 @@
+"""The operator TUI (textual Pilot) attached over the control socket to a running emulated
+``microscene schedule``: progress moves, hold the schedule, abort with confirmation, at 80x24."""
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from controller.control_socket import ControlClient
+from controller.tui import ConfirmAbort, OperatorApp
+from textual.widgets import ProgressBar, Static
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def controller_process(tmp_path):
+    sock = tmp_path / "ctl.sock"
+    out = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "controller.cli", "schedule", "--emulated", "--quick", "--run-now",
+                          "--out", str(out), "--socket", str(sock), "--seed", "4"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    t0 = time.monotonic()
+    while not sock.exists():
+        assert p.poll() is None, p.stderr.read()
+        assert time.monotonic() - t0 < 60, "the controller did not open its socket"
+        time.sleep(0.05)
+    yield p, sock, out
+    if p.poll() is None:
+        os.killpg(p.pid, signal.SIGTERM)
+        try:
+            p.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+async def until(pilot, pred, timeout=60.0):
+    t0 = time.monotonic()
+    while not pred():
+        assert time.monotonic() - t0 < timeout, "condition not reached"
+        await pilot.pause(0.1)
+
+
+async def test_tui_attaches_shows_progress_holds_the_schedule_and_aborts_with_confirmation(controller_process):
+    proc, sock, out = controller_process
+    app = OperatorApp(sock)
+    async with app.run_test(size=(80, 24)) as pilot:
+        def lines():
+            return (app.status or {}).get("scan", {}).get("lines", 0)
+
+        await until(pilot, lambda: lines() > 5)
+        first = lines()
+        bar = app.query_one("#progress", ProgressBar)
+        p1 = bar.progress
+        await until(pilot, lambda: lines() > first + 10)
+        assert bar.progress > p1                                   # progress moves
+        assert "Hz" in str(app.query_one("#scan_text", Static).content)
+        assert app.query_one("#quicklook", Static).content.plain.count("▀") > 100
+
+        second = ControlClient(sock)                               # a second client attaches
+        assert (await second.request("status"))["engine"]["state"] == "running"
+        await second.close()
+
+        await pilot.press("h")
+        await until(pilot, lambda: app.status["schedule"]["held"])
+        assert "HELD" in str(app.query_one("#schedule", Static).content)
+
+        await pilot.press("a")
+        await until(pilot, lambda: isinstance(app.screen, ConfirmAbort))
+        await pilot.press("n")                                     # declined: the scan goes on
+        await until(pilot, lambda: not isinstance(app.screen, ConfirmAbort))
+        n = lines()
+        await until(pilot, lambda: lines() > n + 5)
+        assert app.status["engine"]["state"] == "running"
+
+        await pilot.press("a")
+        await until(pilot, lambda: isinstance(app.screen, ConfirmAbort))
+        await pilot.press("y")
+        await until(pilot, lambda: (app.status.get("last_outcome") or {}).get("exit_status") == "abort")
+        assert app.status["engine"]["state"] == "idle"
+        record = Path(app.status["last_outcome"]["record"])
+    stop = json.loads((record / "manifest.json").read_text())["stop"]
+    assert stop["exit_status"] == "abort" and stop["reason"] == "operator abort from the TUI"
+    assert proc.poll() is None                                     # closing the TUI left the controller running
