@@ -493,10 +493,11 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
     labels, _ = ndimage.label(lo, structure=np.ones((3, 3)))
     keep = np.unique(labels[hi & (labels > 0)])
     n_all = int(valid.sum()) * bands
-    noise = prob.noise if prob.exact else 0.0
-    # Without the synthetic's noise, a replaced pixel loses that noise: its expected whitened share.
+    per_pixel = math.log(n_all)  # one coverage parameter per pixel
+    signal = model - prob.noise if prob.exact else model
+    # Without the synthetic's noise, covering a pixel drops part of that noise: its expected whitened share.
     dropped = 0.0 if prob.exact else float(np.trace(prob.wt.T @ prob.cov_synth @ prob.wt))
-    base_ss = (w ** 2).sum(axis=2)
+    resid = m - model
     out = []
     for lab in keep:
         comp = np.zeros(valid.shape, bool)
@@ -504,38 +505,52 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
         if not comp.any() or comp.sum() > 0.1 * n_pix:
             continue
         region = ndimage.binary_dilation(comp, iterations=2) & valid & ~ctx.shutter_closed[:, None]
+        r = resid[region]
+        noise_r = model[region] - signal[region]
+        wr = prob.white(r)
         best = None
         for kind in ("occluding", "added"):
-            member = comp.copy()
-            for _ in range(3):
-                if not member.any():
+            cover = comp[region].astype(float)
+            for _ in range(4):
+                c2 = float((cover * cover).sum())
+                if c2 == 0:
                     break
+                if kind == "occluding":  # pixel = (1 - c) model + c o
+                    spec = (cover[:, None] * (m[region] - noise_r - (1 - cover[:, None]) * signal[region])
+                            ).sum(axis=0) / c2
+                    d = spec - signal[region]
+                else:  # pixel = model + c a
+                    spec = (cover[:, None] * r).sum(axis=0) / c2
+                    d = np.broadcast_to(spec, r.shape)
+                wd = prob.white(d)
+                dd = (wd * wd).sum(axis=1)
+                cover = np.clip((wd * wr).sum(axis=1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+                gain_px = 2 * cover * (wd * wr).sum(axis=1) - cover ** 2 * dd
                 if kind == "occluding":
-                    spec = (m - noise)[member].mean(axis=0) if prob.exact else m[member].mean(axis=0)
-                    alt = np.where(region[:, :, None], spec + noise, model)
-                    extra = dropped
-                else:
-                    spec = (m - model)[member].mean(axis=0)
-                    alt = np.where(region[:, :, None], model + spec, model)
-                    extra = 0.0
-                alt_ss = (prob.white(m - alt) ** 2).sum(axis=2) + extra
-                member = region & (alt_ss < base_ss)
-            if not member.any():
+                    gain_px -= (1 - (1 - cover) ** 2) * dropped
+                cover = np.where(gain_px > per_pixel, cover, 0.0)
+            if not cover.any():
                 continue
-            delta = float((base_ss - alt_ss)[member].sum())
+            delta = float(gain_px[cover > 0].sum())
             if best is None or delta > best[0]:
-                best = (delta, kind, spec, member)
+                best = (delta, kind, spec, cover, d)
         if best is None:
             continue
-        delta_ssr, kind, spec, member = best
-        delta_bic = delta_ssr / phi - (bands + 3) * math.log(n_all)
+        delta_ssr, kind, spec, cover, d = best
+        delta_bic = delta_ssr / phi - (bands + 3) * math.log(n_all) - per_pixel * int((cover > 0).sum())
         if delta_bic <= bic_threshold:
             continue
+        patch = np.zeros(m.shape)
+        patch[region] = cover[:, None] * d
+        member = np.zeros(valid.shape, bool)
+        member[region] = cover > 0
         ls, ss = np.nonzero(member)
+        wt = cover[cover > 0]
         bias = ctx.bias_cube(m.shape[0])[ls, 0].mean(axis=0) if ctx.bias.ndim == 2 else ctx.bias
-        out.append({"mask": member, "kind": kind, "counts": spec, "delta_bic": delta_bic,
+        out.append({"mask": member, "patch": patch, "kind": kind, "counts": spec, "delta_bic": delta_bic,
                     "spectrum": (ctx.gain * (spec - bias) if kind == "occluding" else ctx.gain * spec),
-                    "line": float(ls.mean()), "sample": float(ss.mean()), "area_px": int(member.sum()),
+                    "line": float((ls * wt).sum() / wt.sum()), "sample": float((ss * wt).sum() / wt.sum()),
+                    "area_px": float(wt.sum()),
                     "lines": [int(ls.min()), int(ls.max())], "samples": [int(ss.min()), int(ss.max())]})
     return out
 
@@ -771,10 +786,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     model_after = prob.model(chain)
     model_after_base = model_after.copy()
     for b in blobs:
-        if b["kind"] == "occluding":
-            model_after[b["mask"]] = b["counts"] + (prob.noise[b["mask"]] if prob.exact else 0.0)
-        else:
-            model_after[b["mask"]] += b["counts"]
+        model_after += b["patch"]
     w_after = prob.white(m - model_after)
     ssr_after = float((w_after[valid] ** 2).sum()) + prob.correction(chain, valid)[0]
     k_total = sum(len(f.x) for f in fits) + len(blobs) * (bands + 3)
