@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -m pip install -q --disable-pip-version-check --upgrade pip >&2
-	@$(PY) -m pip install -q --disable-pip-version-check -e '.[test]' >&2
+	@$(PY) -m pip install -q --disable-pip-version-check -e '.[test,bench]' >&2
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -6,8 +6,10 @@ of the thesis's 1000 collection (zenith 53.32 deg, scene azimuth 68.07 deg),
 with leaves and needles transmitting. Sky rays: cosine-weighted rays from a
 subset of the primary hits. "Bare" is one embreex call on the same ray batch
 and the same scene arrays (INTERSECT with output=1 for primary, OCCLUDED for
-shadow and sky); ours adds NULL re-casts, maps, normals and transmission.
-Prints name=value lines, the headline ratio_vs_bare (total bare time over
+shadow and sky); ours adds NULL re-casts, maps, normals and transmission,
+and for shadow and sky rays also makes the rays from the points (bare gets
+them ready-made). Each pair is timed alternately after one warm-up call each,
+best of REPEAT. Prints name=value lines, the headline ratio_vs_bare (total bare time over
 total our time, all three kinds) last.
 """
 
@@ -28,13 +30,26 @@ SENSOR = np.array([-30.5, -0.5, 16.46])
 TRANSMITTING = {"conifer_needle": 0.2, "pine_top": 0.2, "deciduous_leaf": 0.4, "grass_blade": 0.3}
 
 
-def best_of(fn, repeat=3):
-    times = []
+REPEAT = 7
+
+
+def timed_pair(bare_fn, ours_fn, repeat=REPEAT):
+    """Best-of-``repeat`` seconds of bare and ours, alternated so both see the same load; ours' last result.
+
+    One untimed warm-up call each first (caches, page mappings, lazy state).
+    The machine is shared: the minimum is the least disturbed of the runs.
+    """
+    bare_fn()
+    out = ours_fn()
+    tb, to = [], []
     for _ in range(repeat):
         t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
+        bare_fn()
+        tb.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        out = ours_fn()
+        to.append(time.perf_counter() - t)
+    return min(tb), min(to), out
 
 
 def main():
@@ -48,6 +63,7 @@ def main():
     bvh_s = time.perf_counter() - t
     bare = tracer._full  # the same embreex scene on the same arrays, called directly
     print(f"triangles={scene.n_triangles}")
+    print(f"repeats={REPEAT}")
     print(f"build_s={build_s:.3f}")
     print(f"bvh_s={bvh_s:.3f}")
 
@@ -55,8 +71,7 @@ def main():
     D = look_direction(az.ravel(), el.ravel()).astype(np.float32)
     O = np.broadcast_to(SENSOR.astype(np.float32), D.shape).copy()
     tracer.trace(O[:1000], D[:1000])  # compile the kernels outside the timing
-    tb_p, _ = best_of(lambda: bare.run(O, D, output=1))
-    to_p, hits = best_of(lambda: tracer.trace(O, D))
+    tb_p, to_p, hits = timed_pair(lambda: bare.run(O, D, output=1), lambda: tracer.trace(O, D))
     print(f"primary_rays={len(D)}")
     print(f"primary_bare_mrays_s={len(D) / tb_p / 1e6:.3f}")
     print(f"primary_ours_mrays_s={len(D) / to_p / 1e6:.3f}")
@@ -67,8 +82,7 @@ def main():
     Os, Ds, cos = tracer._surface_rays(P, N, 0, sun=sun)
     lit = cos > 0
     Osb, Ds = Os[lit], Ds[lit]
-    tb_s, _ = best_of(lambda: bare.run(Osb, Ds, query="OCCLUDED"))
-    to_s, vis = best_of(lambda: tracer.sun_visibility(P, N, sun))
+    tb_s, to_s, vis = timed_pair(lambda: bare.run(Osb, Ds, query="OCCLUDED"), lambda: tracer.sun_visibility(P, N, sun))
     print(f"shadow_rays={int(lit.sum())}")
     print(f"shadow_bare_mrays_s={lit.sum() / tb_s / 1e6:.3f}")
     print(f"shadow_ours_mrays_s={lit.sum() / to_s / 1e6:.3f}")
@@ -78,8 +92,8 @@ def main():
     pick = np.random.default_rng(1).choice(len(P), n_sky, replace=False)
     Pk, Nk = P[pick], N[pick]
     Ok, Dk, _ = tracer._surface_rays(Pk, Nk, k, np.random.default_rng(2))
-    tb_k, _ = best_of(lambda: bare.run(Ok, Dk, query="OCCLUDED"))
-    to_k, F = best_of(lambda: tracer.sky_view(Pk, Nk, k, np.random.default_rng(2)))
+    tb_k, to_k, F = timed_pair(lambda: bare.run(Ok, Dk, query="OCCLUDED"),
+                               lambda: tracer.sky_view(Pk, Nk, k, np.random.default_rng(2)))
     print(f"sky_rays={len(Dk)}")
     print(f"sky_bare_mrays_s={len(Dk) / tb_k / 1e6:.3f}")
     print(f"sky_ours_mrays_s={len(Dk) / to_k / 1e6:.3f}")

@@ -287,7 +287,8 @@ class Controller:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """``microscene collect``'s arguments (``schedule`` shares them)."""
     p.add_argument("--emulated", action="store_true", help="start the device emulators and stop them afterwards")
-    p.add_argument("--quick", action="store_true", help="the [quick] sizes: short sweep, short lines (tests, demos)")
+    p.add_argument("--quick", action="store_true",
+                   help="the [quick] sizes: short sweep, short lines; emulated weather without rain (tests, demos)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="records go to OUT/<site>/<YYYYMMDDTHHMM>/")
     p.add_argument("--truth", type=Path, help="truth profile the emulated spectrometer renders (with --emulated)")
     p.add_argument("--seed", type=int, default=0, help="seed of the emulators")
@@ -304,6 +305,14 @@ def scene_source_factory(truth: Path | None):
         return None
     raise NotImplementedError(f"--truth {truth}: the truth-world scene source for the emulated spectrometer "
                               "is not built yet")
+
+
+def fair_weather(cfgs):
+    """Emulator configs whose weather never rains: quick runs are tests and demos of the pipeline,
+    which a rain shower in the emulated weather would suspend for up to the misfire grace."""
+    w = cfgs.weather
+    return dataclasses.replace(cfgs, weather=dataclasses.replace(
+        w, emulator=dataclasses.replace(w.emulator, rain_events_per_day=0.0)))
 
 
 def device_configs():
@@ -336,6 +345,8 @@ def build_devices(cfgs, addresses: dict) -> Devices:
 def station(args):
     """(devices, emulators or None) for the command line's choice; the emulators stop on leaving."""
     cfgs = device_configs()
+    if args.quick:
+        cfgs = fair_weather(cfgs)
     if not args.emulated:
         raise NotImplementedError("collecting from real hardware needs the device addresses in configs/devices/*.toml; "
                                   "use --emulated")

@@ -73,8 +73,6 @@ class CollectionConfig:
     start_angle_deg: float = field(default=0.0, metadata={"min": -360.0, "max": 360.0,
                                                            "units": "deg turntable, first scan line"})
     park_angle_deg: float = field(default=0.0, metadata={"min": -360.0, "max": 360.0, "units": "deg turntable"})
-    runup_s: float = field(default=1.0, metadata={"min": 0.0, "max": 60.0,
-                                                  "units": "s of flight before the start angle"})
     disk_min_free_mb: float = field(default=500.0, metadata={"min": 0.0, "units": "MB left free after the record"})
     device_timeout_s: float = field(default=5.0, metadata={"min": 0.01, "max": 600.0, "units": "s"})
     move_timeout_s: float = field(default=120.0, metadata={"min": 0.1, "max": 3600.0, "units": "s"})

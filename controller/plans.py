@@ -1,7 +1,7 @@
 """The collection plan: one hourly panorama (thesis sec. 3.1.2-3.1.3) as a generator of engine messages.
 
 Phases (checkpoints): ``preflight`` (every device answers, weather within the
-limits) -> ``safe`` (shutter closed) -> ``move_to_start`` (spectrometer
+limits) -> ``safe`` (shutter closed, no acquisition running) -> ``move_to_start`` (spectrometer
 configured, turntable at the run-up angle) -> ``dark_start`` -> ``scan`` ->
 ``dark_end`` -> ``park``. The three acquisition phases form one cube and are
 not resumable; the others are.
@@ -9,10 +9,13 @@ not resumable; the others are.
 Acquisition. The spectrometer runs from the first dark line to the last. The
 turntable starts flying at ``instrument.angular_velocity_deg_s`` (one IFOV per
 line at the line rate) as the first dark lines are taken, from
-``start - dark_lines_start`` IFOVs, so it is at speed and at the start angle
-when the shutter opens; the dark lines at the start are its run-up. After
-``lines_per_scan`` open lines the shutter closes, the end dark lines are taken
-while the table runs on, then the table stops and parks.
+``start - dark_lines_start`` IFOVs, so it is at speed when it reaches the
+start angle: the dark lines at the start are its run-up. The shutter opens
+once those dark lines are in and the encoder has reached the start angle (the
+table's acceleration lags a little, so a few more dark lines than asked for
+may come). After ``lines_per_scan`` open lines the shutter closes, the end dark
+lines are taken while the table runs on, then the table stops and parks. The
+shutter state of a line is the one the spectrometer reports with it.
 
 Line stamps. Time: the spectrometer's clock, mapped to the host's monotonic
 clock by the first frame's arrival, and the monotonic clock to UTC once per run
@@ -20,11 +23,12 @@ clock by the first frame's arrival, and the monotonic clock to UTC once per run
 stamps carry one constant offset (the first frame's transfer latency, well
 under a millisecond on 127.0.0.1, plus the host clock's UTC error). Angle:
 linear interpolation in time between encoder readings polled during the flight
-(each reading stamped at the midpoint of its request and reply). At constant
-velocity ``v`` the error is at most ``v * rtt / 2`` plus the encoder's
-readback noise (``rtt`` the poll round trip, a few ms on a 115200-baud pty:
-about 0.002 deg = 0.03 IFOV for the full scan); ``Acquisition.encoder_rtt_s``
-records the round trips measured.
+(Zaber ``get encoder.pos`` where the stage has an encoder, each reading stamped
+at the midpoint of its request and reply). At constant velocity ``v`` the
+error is at most ``v * rtt / 2`` plus the encoder's readback noise, ``rtt``
+being the poll round trip: 0.4 ms measured against the emulator's pty, i.e.
+0.004 IFOV at 20 Hz and 0.02 IFOV at 100 Hz (benchmarks/collection.py);
+``Acquisition.encoder_rtt_s`` keeps the round trips of each run.
 """
 
 from __future__ import annotations

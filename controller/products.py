@@ -9,6 +9,7 @@ alone. Derived products: ``sim/`` (the synthetic twin), ``calibrated.*``,
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from controller.config import load_data
@@ -22,7 +23,9 @@ def _doc(rec: Record, key: str, cls):
     start = rec.manifest.get("start", {})
     if key not in start:
         raise RecordError(rec.path / "manifest.json", f"start document has no '{key}' (was it written by microscene collect?)")
-    data = dict(start[key])
+    # The start document may also carry derived figures (ifov, velocity) for readers: keep the fields.
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    data = {k: v for k, v in dict(start[key]).items() if k in names}
     if cls is Mount:
         data["position_m"] = list(data["position_m"])
     return load_data(data, cls, source=f"{rec.path / 'manifest.json'}:start.{key}")

@@ -19,7 +19,8 @@ from controller.records import RecordError
 
 def add_arguments(p) -> None:
     p.add_argument("record", help="the record folder")
-    p.add_argument("--quick", action="store_true", help="smaller windows (demo-sized records)")
+    p.add_argument("--quick", action="store_true", default=None,
+                   help="smaller windows (the default for demo-sized records)")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -36,10 +37,15 @@ def ensure_products(record: Path, log=print) -> None:
 
 
 def load_pair(record: Path):
-    measured = np.asarray(envi.open_cube(record / "calibrated.hdr"), np.float32)
-    synthetic = np.asarray(envi.open_cube(record / "sim" / "calibrated.hdr"), np.float32)
+    """Calibrated measured and synthetic radiance of the open-shutter lines (the scene), their bands,
+    good bands, and the twin's material image."""
+    from controller.records import read_record
+
+    open_ = ~read_record(record).shutter_closed
+    measured = np.asarray(envi.open_cube(record / "calibrated.hdr"), np.float32)[open_]
+    synthetic = np.asarray(envi.open_cube(record / "sim" / "calibrated.hdr"), np.float32)[open_]
     meta = envi.parse_header(record / "calibrated.hdr")
-    material = np.asarray(envi.open_cube(record / "sim" / "material.hdr"))[:, :, 0].astype(np.int32)
+    material = np.asarray(envi.open_cube(record / "sim" / "material.hdr"))[:, :, 0].astype(np.int32)[open_]
     names = {int(k): v for k, v in json.loads((record / "sim" / "truth.json").read_text())["materials"].items()}
     return measured, synthetic, np.asarray(meta["wavelength"]), np.asarray(meta["bbl"]) > 0, material, names
 
@@ -58,11 +64,14 @@ def write_report(record: Path, metrics: dict, figures: dict, sections=()) -> Pat
     return out / "report.html"
 
 
-def run(record: Path, *, quick: bool = False, seed: int = 0, log=print) -> Path:
+def run(record: Path, *, quick: bool | None = None, seed: int = 0, log=print) -> Path:
+    """Metrics and report; ``quick`` (smaller windows) defaults to on for demo-sized records."""
     from validation.pipeline import validate_pair
 
     ensure_products(record, log)
     measured, synthetic, wl, bbl, material, names = load_pair(record)
+    if quick is None:
+        quick = measured.shape[0] * measured.shape[1] < 400_000
     metrics, figures = validate_pair(measured, synthetic, wl, bbl, material, names, quick=quick, seed=seed)
     return write_report(record, metrics, figures)
 

@@ -349,3 +349,27 @@ class AtmosphericPath:
         scattered = (b_sca / b_ext) * source * -np.expm1(-b_ext * r[:, None])
         # Light scattered along the path crosses, on average, half the path's gas absorption.
         return scattered * np.exp(-self._gas(0.5 * r))
+
+    def radiance_components(self, range_m) -> np.ndarray:
+        """``radiance`` split by its dependence on the scattering angle: ``(n, 3, W)``.
+
+        ``radiance(r, v) = sum_j path_phase_weights(v)[:, j] * radiance_components(r)[:, j]``: the
+        Rayleigh part (weight 1 + cos^2), the aerosol Henyey-Greenstein part (weight p_HG(cos)) and
+        the isotropic ambient part (weight 1), each already through the path's extinction and half its
+        gas absorption. The range dependence can then be tabulated (and band-integrated) once per scan.
+        """
+        r = np.asarray(range_m, float).reshape(-1)
+        b_r = self.rayleigh_ext_per_m[None, :]
+        b_as = (self.aerosol_ssa * self.aerosol_ext_per_m)[None, :]
+        b_ext = b_r + self.aerosol_ext_per_m[None, :]
+        grow = -np.expm1(-b_ext * r[:, None]) * np.exp(-self._gas(0.5 * r)) / b_ext
+        e = self.E_dir_normal[None, :] / (4.0 * np.pi)
+        return np.stack([e * 0.75 * b_r * grow, e * b_as * grow, self.ambient_radiance[None, :] * (b_r + b_as) * grow],
+                        axis=1)
+
+    def phase_weights(self, ray_direction) -> np.ndarray:
+        """The weights ``(n, 3)`` of ``radiance_components`` for rays ``ray_direction`` ``(n, 3)`` (sensor to hit)."""
+        v = np.asarray(ray_direction, float)
+        v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+        c = v @ self.to_sun
+        return np.stack([1.0 + c**2, _hg_phase(c, self.aerosol_asymmetry), np.ones_like(c)], axis=-1)

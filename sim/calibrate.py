@@ -75,12 +75,13 @@ def bias_from_dark(raw: np.ndarray, shutter_closed, method: str = "start") -> np
     return np.broadcast_to(mean(need[0][1]), (lines, raw.shape[2])).copy()
 
 
-def calibrate(raw: np.ndarray, shutter_closed, gain, bbl, method: str = "start",
-              bit_depth: int = 16) -> tuple[np.ndarray, CalibrationFlags]:
+def calibrate(raw: np.ndarray, shutter_closed, gain, bbl, method: str = "start", *,
+              bit_depth: int) -> tuple[np.ndarray, CalibrationFlags]:
     """Radiance ``(lines, samples, bands)`` float32 [W m-2 sr-1 um-1] = gain * (raw - bias) and its flags.
 
     ``gain`` per band [W m-2 sr-1 um-1 per count]; ``bbl`` the ENVI good-band
-    list (1 good, 0 bad); ``bit_depth`` of the ADC, whose full scale
+    list (1 good, 0 bad); ``bit_depth`` of the ADC (required: a 12-bit
+    sensor saturates at 4095, far below uint16's limit), whose full scale
     ``2**bit_depth - 1`` marks a saturated value. Every band is calibrated
     (bad ones too, so the cube keeps the raw cube's shape); the flags say
     which bands, lines and values not to trust.

@@ -227,17 +227,21 @@ def _defocus(x, p, ctx, sl):
         return x
     frac = np.arange(samples) / max(samples - 1, 1)
     t = (s0 * np.clip((frac - onset) / (1.0 - onset), 0.0, None)) ** 2  # variance per sample
-    levels = np.linspace(0.0, s0 * s0, 7)
-    out = np.empty_like(x)
-    k = np.clip(np.searchsorted(levels, t, side="right") - 1, 0, len(levels) - 2)
-    w = ((t - levels[k]) / (levels[k + 1] - levels[k]))[None, :, None]
-    lo = x
+    # Only the blurred columns and a margin wider than the widest kernel are worked on.
+    first = int(np.flatnonzero(t > 0)[0]) if (t > 0).any() else samples
+    c0 = max(0, first - int(np.ceil(4.0 * s0)) - 2)
+    out = x.copy()
+    sub, tsub = x[:, c0:], t[c0:]
+    levels = np.linspace(0.0, s0 * s0, 6)
+    k = np.clip(np.searchsorted(levels, tsub, side="right") - 1, 0, len(levels) - 2)
+    w = ((tsub - levels[k]) / (levels[k + 1] - levels[k]))[None, :, None]
+    lo = sub
     for i in range(len(levels) - 1):
-        # Blurs compose (t adds), so each level is one more small step from the last.
+        # Blurs compose (variances add), so each level is one more small step from the last.
         hi = blur(lo, np.sqrt(levels[i + 1] - levels[i]))
-        cols = k == i
+        cols = (k == i) & (tsub > 0)
         if cols.any():
-            out[:, cols] = (1 - w[:, cols]) * lo[:, cols] + w[:, cols] * hi[:, cols]
+            out[:, c0:][:, cols] = (1 - w[:, cols]) * lo[:, cols] + w[:, cols] * hi[:, cols]
         lo = hi
     return out
 
@@ -373,7 +377,7 @@ def apply_all(effects, cube: np.ndarray, ctx: Context, *, domain: str = "counts"
     for name, _ in effects:
         if name not in EFFECTS:
             raise ValueError(f"effect: {name!r} is not one of {', '.join(EFFECTS)}")
-    out = np.asarray(cube, np.float64)
+    out = np.array(cube, np.float64)  # a copy even with no effects: callers may write to it
     for name, params in sorted(effects, key=lambda e: ORDER.index(e[0])):
         out = apply(name, params, out, ctx, domain=domain, rng=rng)
     return out

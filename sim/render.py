@@ -19,7 +19,7 @@ factor, the anisotropic sky weight and the background radiance from
 ``sky_rays`` cosine-weighted rays per hit, Ward specular lobes for sun and sky,
 path transmission and radiance over the hit's range (``sim.atmosphere``).
 Spectra live on ``sim.radiometry.MODEL_WAVELENGTH_NM`` and are band-integrated
-with the instrument's Gaussian responses (``sim.radiometry.band_matrix``).
+with the instrument's Gaussian responses or tabulated curves (``sim.radiometry.band_matrix``).
 """
 
 from __future__ import annotations
@@ -30,12 +30,13 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from numba import njit
 
 from sim import atmosphere as atmos
 from sim.instrument import Instrument
-from sim.materials import MaterialTable, material_table
+from sim.materials import MATERIALS, Material, MaterialTable, family_curve, material_table
 from sim.pose import Mount, Pose
-from sim.radiometry import MODEL_WAVELENGTH_NM, band_matrix, mirror_direction, radiance
+from sim.radiometry import MODEL_WAVELENGTH_NM, band_matrix, mirror_direction, tabulated_response, ward_brdf
 from sim.sensor import (STREAM_SKY, STREAM_SUBPIXEL, SensorEffects, apply_psf, dark_lines, line_noise, line_rng,
                         pixel_directions, to_counts)
 from sim.site import Site
@@ -46,23 +47,21 @@ TRUTH_IMAGES = {"material": (np.int16, -1), "object": (np.int16, -1), "shadow": 
                 "sky_view": (np.float32, np.nan), "range_m": (np.float32, np.nan)}
 
 
-class World(Protocol):
-    """What the renderer needs of a scene: a tracer (``sim.tracer.Tracer``'s methods) and its materials."""
-
-    tracer: Any
-    materials: MaterialTable
-
-
 class WorldSpec(Protocol):
-    """A picklable recipe for a ``World``; ``build()`` runs once per worker process."""
+    """A picklable recipe for a ``BuiltWorld``; ``build()`` runs once per worker process."""
 
-    def build(self) -> World: ...
+    def build(self) -> "BuiltWorld": ...
 
 
 @dataclass(frozen=True)
 class BuiltWorld:
+    """What the renderer needs of a scene: a tracer (``sim.tracer.Tracer``'s methods) and its materials."""
+
     tracer: Any
     materials: MaterialTable
+    #: The library entries behind ``materials`` (row for row), whose families texture maps pick from;
+    #: None: every texel has its material's own curve.
+    library: tuple[Material, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -80,7 +79,8 @@ class SceneWorld:
         scene = build_scene(self.scene, include_truth_only=self.include_truth_only, seed=self.seed)
         table = material_table(scene.material_names)
         # Shadow rays take one transmittance per material: its mean over the model grid.
-        return BuiltWorld(Tracer(scene, table.transmittance.mean(axis=1)), table)
+        return BuiltWorld(Tracer(scene, table.transmittance.mean(axis=1)), table,
+                          tuple(MATERIALS[n] for n in scene.material_names))
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,6 +108,8 @@ class RenderContext:
     sky_rays: int = field(default=16, metadata={"min": 1, "max": 4096, "units": "background rays per hit"})
     bias_counts: np.ndarray | None = None
     noise_covariance_counts2: np.ndarray | None = None
+    #: Tabulated band responses ``(wavelength_nm (K,), response (bands, K))``; None: Gaussians from the band table.
+    spectral_response: tuple[np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self):
         n = len(self.poses)
@@ -120,6 +122,8 @@ class RenderContext:
         if self.effects.noise and self.effects.noise_source == "dark" and self.noise_covariance_counts2 is None:
             raise ValueError("noise_covariance_counts2: noise_source 'dark' needs a covariance from the dark lines")
         bands = self.instrument.bands
+        if self.spectral_response is not None and np.shape(self.spectral_response[1])[0] != bands:
+            raise ValueError(f"spectral_response: {np.shape(self.spectral_response[1])[0]} curves for {bands} bands")
         if self.bias_counts is not None and np.shape(self.bias_counts) not in ((bands,), (n, bands)):
             raise ValueError(f"bias_counts: shape {np.shape(self.bias_counts)}, expected ({bands},) or ({n}, {bands})")
 
@@ -161,16 +165,61 @@ def _cached(kind: str, key_obj, make):
     return hit[1]
 
 
+#: Range nodes [m] of the scan's path tables: 0 and 480 log-spaced from 0.5 m to 50 km (ratio 1.024).
+RANGE_NODES_M = np.concatenate([[0.0], np.geomspace(0.5, 5.0e4, 480)])
+
+
 @dataclass(frozen=True)
 class _Scan:
-    """What is shared by all lines of one context: the world, the band responses, the path model."""
+    """What is shared by all lines of one context: the world, the band responses, the path tables."""
 
-    world: World
+    world: BuiltWorld
     bands: np.ndarray       # (B, W) band_matrix
     path: atmos.AtmosphericPath
     dayofyear: int
     zenith_deg: np.ndarray  # (lines,) apparent sun zenith at each line's time
     to_sun: np.ndarray      # (lines, 3) unit vector to the sun, scene frame
+    basis: np.ndarray       # (3m, W) reflectance rows: each material's curve, its family mean, its family std
+    z_range: np.ndarray     # (m, 2) texture z-scores between which the family curve is not clipped
+    path_tau: np.ndarray    # (3, K, m + 1, B) band transmission (sun, sky, background light; last row: white)
+    path_radiance: np.ndarray  # (K, 3, B) band path-radiance components (``AtmosphericPath.radiance_components``)
+
+
+def _reflectance_basis(world: BuiltWorld) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``(3m, W)``: the materials' curves, their families' mean and std; and each family's unclipped z range.
+
+    ``family_curve`` is mean + z std clipped to [0, 1]; for z inside ``z_range`` no wavelength is clipped, so
+    anything linear in the reflectance is the mean's value plus z times the std's.
+    """
+    table = world.materials
+    r = table.reflectance
+    if not world.library:
+        return np.concatenate([r, r, np.zeros_like(r)]), np.tile([-np.inf, np.inf], (len(r), 1))
+    fam = [m.family_at(table.wavelength_nm) for m in world.library]
+    mean, std = np.stack([f.mean(axis=0) for f in fam]), np.stack([f.std(axis=0) for f in fam])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo = np.where(std > 0, -mean / std, -np.inf).max(axis=1)
+        hi = np.where(std > 0, (1.0 - mean) / std, np.inf).min(axis=1)
+    return np.concatenate([r, mean, std]), np.stack([lo, hi], axis=1)
+
+
+def _path_tables(path: atmos.AtmosphericPath, irr: atmos.SolarIrradiance, reflectance: np.ndarray, m: np.ndarray):
+    """Band-space path tables on ``RANGE_NODES_M``: transmission ``(3, K, m + 1, B)`` and radiance ``(K, 3, B)``.
+
+    The band transmission of light ``e`` reflected by material ``j`` is
+    ``B[tau2 e r_j] / B[e r_j]`` (B: band integration), for ``e`` the sun's, the sky's and the global
+    (background) irradiance; row m is for a white reflector (the specular lobes).
+    """
+    tau = path.transmission(RANGE_NODES_M)                                   # (K, W)
+    rows = np.vstack([reflectance, np.ones(reflectance.shape[1])])          # (m + 1, W)
+    out = []
+    for e in (irr.E_dir_normal, irr.E_diffuse, irr.E_global_horizontal):
+        light = rows * e
+        num = (tau[:, None, :] * light[None]) @ m.T                          # (K, m + 1, B)
+        den = light @ m.T
+        flat = (tau * e) @ m.T / np.maximum(e @ m.T, 1e-300)
+        out.append(np.where(den > 0, num / np.where(den > 0, den, 1.0), flat[:, None, :]))
+    return np.stack(out), path.radiance_components(RANGE_NODES_M) @ m.T
 
 
 def _scan(ctx: RenderContext) -> _Scan:
@@ -178,7 +227,11 @@ def _scan(ctx: RenderContext) -> _Scan:
 
     def make():
         inst = ctx.instrument
-        m = band_matrix(MODEL_WAVELENGTH_NM, inst.band_center_nm, inst.band_fwhm_nm)
+        if ctx.spectral_response is None:
+            m = band_matrix(MODEL_WAVELENGTH_NM, inst.band_center_nm, inst.band_fwhm_nm)
+        else:
+            table_nm, table = ctx.spectral_response
+            m = band_matrix(MODEL_WAVELENGTH_NM, response=tabulated_response(table_nm, table, MODEL_WAVELENGTH_NM))
         # SPA for every line of the scan at once (the same call in every worker, so the same bits).
         times = np.asarray(ctx.times_utc).astype("datetime64[ns]")
         atm = ctx.atmosphere
@@ -191,10 +244,12 @@ def _scan(ctx: RenderContext) -> _Scan:
         day = times[mid].astype("datetime64[D]")
         doy = int((day - day.astype("datetime64[Y]")).astype(int)) + 1
         irr = atmos.solar_irradiance(atm, float(zen[mid]), doy)
-        return _Scan(world, m, atmos.AtmosphericPath.build(atm, irr, to_sun[mid]), doy, zen, to_sun)
+        path = atmos.AtmosphericPath.build(atm, irr, to_sun[mid])
+        basis, z_range = _reflectance_basis(world)
+        tau, lu = _path_tables(path, irr, world.materials.reflectance, m)
+        return _Scan(world, m, path, doy, zen, to_sun, basis, z_range, tau, lu)
 
-    return _cached("scan", (ctx.world, ctx.instrument, ctx.atmosphere, ctx.site, ctx.times_utc,
-                            ctx.shutter_closed), make)
+    return _cached("scan", ctx, make)
 
 
 # --- one line ----------------------------------------------------------------------------------------------------
@@ -206,46 +261,170 @@ def _mode(ids: np.ndarray) -> np.ndarray:
     return np.take_along_axis(ids, votes.argmax(-1)[..., None], -1)[..., 0]
 
 
-def _shade(scan: _Scan, ctx: RenderContext, line: int, origin: np.ndarray, dirs: np.ndarray):
-    """Spectral radiance ``(n, W)`` at the aperture along unit rays ``dirs`` ``(n, 3)``, and per-ray truth."""
-    tracer, table = scan.world.tracer, scan.world.materials
-    atm = ctx.atmosphere
+@dataclass(frozen=True)
+class _LineRays:
+    """One line's traced rays: primary hits and, for the ``h`` hit rays, what shading needs of the world."""
+
+    dirs: np.ndarray        # (n, 3) unit primary rays, pixel-major (N^2 sub-samples per pixel)
+    hits: Any               # sim.tracer.Hits of the primary rays
+    h: np.ndarray           # (nh,) indices of the hit rays
+    visibility: np.ndarray  # (nh,) sun visibility
+    sky_view: np.ndarray    # (nh,) F
+    sky_weight: np.ndarray  # (nh,) anisotropic sky weight
+    background: np.ndarray  # (nh, k) material each background ray hit, -1 sky
+    irradiance: atmos.SolarIrradiance
+
+
+def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
+    """Primary, shadow and background rays of one line (all of its random draws from its own streams)."""
+    tracer, atm = scan.world.tracer, ctx.atmosphere
+    pose = ctx.poses[line]
+    dirs = pixel_directions(ctx.instrument, [pose], ctx.oversampling,
+                            rng=[line_rng(ctx.seed, STREAM_SUBPIXEL, line)]).reshape(-1, 3)
+    origin = np.array([pose.x_m, pose.y_m, pose.z_m], float)
     to_sun = scan.to_sun[line]
-    irr = atmos.solar_irradiance(atm, float(scan.zenith_deg[line]), scan.dayofyear)
-    n = len(dirs)
-    hits = tracer.trace(np.broadcast_to(origin, (n, 3)), dirs)
+    hits = tracer.trace(np.broadcast_to(origin, dirs.shape), dirs)
     h = np.flatnonzero(hits.hit)
-    L = np.zeros((n, MODEL_WAVELENGTH_NM.size))
+    k = ctx.sky_rays
+    irr = atmos.solar_irradiance(atm, float(scan.zenith_deg[line]), scan.dayofyear)
+    if not len(h):
+        return _LineRays(dirs, hits, h, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, k), np.int32), irr)
+    P, Ng = hits.point[h], hits.normal[h].astype(float)
+    vis = tracer.sun_visibility(P, Ng, to_sun)
+    bg_dirs, bg = tracer.background(P, Ng, k, line_rng(ctx.seed, STREAM_SKY, line))
+    sky = ~np.asarray(bg.hit).reshape(len(h), k)
+    weight = atmos.sky_view_weight(bg_dirs, sky, to_sun, atm.sky_type)
+    bg_mat = np.where(bg.hit, bg.material, -1).reshape(len(h), k).astype(np.int32)
+    return _LineRays(dirs, hits, h, vis, sky.mean(axis=1), weight, bg_mat, irr)
+
+
+@njit(cache=True)
+def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, node, frac, phase, bg_mat,
+                sun, sky, back, own_sun, own_sky, own_back, e_sun, e_sky, tau, lu, out):
+    """Sum each hit ray's band radiance into its pixel: ``out[pix] += tau2 (surface terms) + L_u``.
+
+    Per ray i (material m, textured or not) and band b, with the band products of the line's tables
+    (``_line_tables``) or, where ``own[i] >= 0``, the ray's own rows of ``own_sun``/``own_sky``/``own_back``:
+    surface = T_sun (a_sun S + a_spec E_sun) + T_sky (w_sky D + r_spec E_sky) + T_bg f_bg K,
+    K the mean over the background rays that hit something of the background products, T the band
+    transmissions interpolated at the ray's range, L_u the phase-weighted path-radiance components.
+    """
+    nm = tau.shape[2] - 1
+    nb = out.shape[1]
+    kbg = bg_mat.shape[1]
+    S, D, K = np.empty(nb), np.empty(nb), np.empty(nb)
+    for i in range(pix.shape[0]):
+        m, zi, o = mat[i], z[i], own[i]
+        if o >= 0:
+            for b in range(nb):
+                S[b], D[b], K[b] = own_sun[o, b], own_sky[o, b], own_back[o, b]
+        else:
+            if textured[i]:
+                for b in range(nb):
+                    S[b] = sun[nm + m, b] + zi * sun[2 * nm + m, b]
+                    D[b] = sky[nm + m, b] + zi * sky[2 * nm + m, b]
+            else:
+                for b in range(nb):
+                    S[b], D[b] = sun[m, b], sky[m, b]
+            blocked = 0
+            for b in range(nb):
+                K[b] = 0.0
+            for q in range(kbg):
+                mq = bg_mat[i, q]
+                if mq < 0:
+                    continue
+                blocked += 1
+                if textured[i]:
+                    for b in range(nb):
+                        K[b] += back[nm + m, mq, b] + zi * back[2 * nm + m, mq, b]
+                else:
+                    for b in range(nb):
+                        K[b] += back[m, mq, b]
+            if blocked > 0:
+                for b in range(nb):
+                    K[b] /= blocked
+        k, t = node[i], frac[i]
+        s = 1.0 - t
+        p = pix[i]
+        for b in range(nb):
+            t_sun = s * tau[0, k - 1, m, b] + t * tau[0, k, m, b]
+            t_sky = s * tau[1, k - 1, m, b] + t * tau[1, k, m, b]
+            t_bg = s * tau[2, k - 1, m, b] + t * tau[2, k, m, b]
+            white_sun = s * tau[0, k - 1, nm, b] + t * tau[0, k, nm, b]
+            white_sky = s * tau[1, k - 1, nm, b] + t * tau[1, k, nm, b]
+            path = 0.0
+            for j in range(3):
+                path += phase[i, j] * (s * lu[k - 1, j, b] + t * lu[k, j, b])
+            out[p, b] += (t_sun * a_sun[i] * S[b] + white_sun * a_spec[i] * e_sun[b] + t_sky * w_sky[i] * D[b]
+                          + white_sky * r_spec[i] * e_sky[b] + t_bg * f_bg[i] * K[b] + path)
+
+
+def _line_tables(scan: _Scan, irr: atmos.SolarIrradiance):
+    """Band products of the line's light with every reflectance row: sun and sky ``(3m, B)``, background
+    ``(3m, m, B)`` (row j lit by the global irradiance off material m'), and the bare sun and sky ``(B,)``."""
+    m, basis, r = scan.bands, scan.basis, scan.world.materials.reflectance
+    sun = basis @ (m * (irr.E_dir_normal / np.pi)).T
+    sky = basis @ (m * (irr.E_diffuse / np.pi)).T
+    lit = r[:, None, :] * (m * (irr.E_global_horizontal / np.pi))[None]    # (m, B, W): band rows lit off m'
+    back = (basis @ lit.reshape(-1, basis.shape[1]).T).reshape(len(basis), len(r), m.shape[0])
+    return sun, sky, back, m @ irr.E_dir_normal, m @ irr.E_diffuse
+
+
+def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.ndarray:
+    """Band radiance ``(samples, B)`` at the aperture of a line's pixels (the mean of their sub-samples)."""
+    table, atm, irr = scan.world.materials, ctx.atmosphere, rays.irradiance
+    to_sun = scan.to_sun[line]
+    samples, nb = ctx.instrument.pixels_per_line, scan.bands.shape[0]
+    k2 = ctx.oversampling ** 2
+    hits, h = rays.hits, rays.h
+    sun, sky, back, e_sun, e_sky = _line_tables(scan, irr)
+    out = np.zeros((samples, nb))
     miss = np.flatnonzero(~hits.hit)
-    L[miss] = atmos.sky_radiance(dirs[miss], to_sun, irr.E_diffuse, atm.sky_type)
-    vis, F = np.zeros(n), np.full(n, np.nan)
+    shape = atmos.sky_radiance_shape(rays.dirs[miss], to_sun, atm.sky_type)
+    out += np.bincount(miss // k2, weights=shape, minlength=samples)[:, None] * e_sky[None, :]
     if len(h):
-        P, Ng, Ns = hits.point[h], hits.normal[h].astype(float), hits.shading_normal[h].astype(float)
-        mat = hits.material[h]
-        to_viewer = -dirs[h]
-        vis[h] = tracer.sun_visibility(P, Ng, to_sun)
-        bg_dirs, bg = tracer.background(P, Ng, ctx.sky_rays, line_rng(ctx.seed, STREAM_SKY, line))
-        k = ctx.sky_rays
-        sky = ~bg.hit.reshape(len(h), k)
-        F[h] = sky.mean(axis=1)
-        weight = atmos.sky_view_weight(bg_dirs, sky, to_sun, atm.sky_type)
-        # Background L_b: the mean reflectance of the surroundings the blocked rays hit, lit by the global
-        # irradiance (one bounce, Lambertian, unshadowed).
-        bg_mat = np.where(bg.hit, bg.material, -1).reshape(len(h), k)
-        m = len(table.names)
-        rows = np.repeat(np.arange(len(h)), k)[bg_mat.ravel() >= 0]
-        counts = np.bincount(rows * m + bg_mat.ravel()[bg_mat.ravel() >= 0], minlength=len(h) * m).reshape(-1, m)
-        blocked = np.maximum(counts.sum(1, keepdims=True), 1)
-        L_b = (counts / blocked) @ table.reflectance * (irr.E_global_horizontal / np.pi)
-        mirror = mirror_direction(Ns, to_viewer)
-        L[h] = radiance(table.reflectance[mat], Ns @ to_sun, vis[h], F[h], irr.E_dir_normal, irr.E_diffuse,
-                        sky_weight=weight, background=L_b,
-                        path_transmission=scan.path.transmission(hits.t[h]),
-                        path_radiance=scan.path.radiance(hits.t[h], dirs[h]),
-                        specular_rho=table.specular_rho[mat], specular_alpha=table.specular_alpha[mat],
-                        normal=Ns, to_viewer=to_viewer, to_sun=to_sun,
-                        sky_mirror_radiance=atmos.sky_radiance(mirror, to_sun, irr.E_diffuse, atm.sky_type))
-    return L, hits, vis, F
+        mat = hits.material[h].astype(np.int64)
+        Ns = hits.shading_normal[h].astype(float)
+        to_viewer = -rays.dirs[h]
+        cos_sun = np.clip(Ns @ to_sun, 0.0, 1.0)
+        a_sun = rays.visibility * cos_sun
+        rho = table.specular_rho[mat]
+        a_spec = a_sun * ward_brdf(Ns, to_sun, to_viewer, rho, table.specular_alpha[mat])
+        r_spec = rho * atmos.sky_radiance_shape(mirror_direction(Ns, to_viewer), to_sun, atm.sky_type)
+        z = hits.texture_z[h, 0].astype(float) if scan.world.library else np.full(len(h), np.nan)
+        textured = np.isfinite(z)
+        lo, hi = scan.z_range[mat, 0], scan.z_range[mat, 1]
+        clipped = np.flatnonzero(textured & ((z < lo) | (z > hi)))
+        own = np.full(len(h), -1, np.int64)
+        own[clipped] = np.arange(len(clipped))
+        o_sun, o_sky, o_back = _clipped_rows(scan, irr, mat[clipped], z[clipped], rays.background[clipped])
+        rng = np.asarray(hits.t, float)[h]
+        if np.any(~np.isfinite(rng)) or np.any(rng < 0):
+            raise ValueError("range_m: ranges must be finite and non-negative")
+        nodes = RANGE_NODES_M
+        node = np.clip(np.searchsorted(nodes, rng, side="right"), 1, nodes.size - 1)
+        frac = np.clip((rng - nodes[node - 1]) / (nodes[node] - nodes[node - 1]), 0.0, 1.0)
+        _accumulate(h // k2, mat, textured, np.where(textured, z, 0.0), own, a_sun, rays.sky_weight,
+                    1.0 - rays.sky_view, a_spec, r_spec, node, frac, scan.path.phase_weights(rays.dirs[h]),
+                    rays.background, sun, sky, back, o_sun, o_sky, o_back, e_sun, e_sky, scan.path_tau,
+                    scan.path_radiance, out)
+    return out / k2
+
+
+def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat):
+    """Sun, sky and background band products ``(n, B)`` of textured hits whose family curve clips at [0, 1],
+    from their spectra (``family_curve``): the products are not linear in z there."""
+    wl, m, lib, table = scan.world.materials.wavelength_nm, scan.bands, scan.world.library, scan.world.materials
+    r = np.zeros((len(mat), wl.size))
+    for j in np.unique(mat):
+        sel = mat == j
+        r[sel] = family_curve(lib[j], z[sel], wl)
+    counts = np.zeros((len(mat), len(table.names)))
+    rows, cols = np.nonzero(bg_mat >= 0)
+    np.add.at(counts, (rows, bg_mat[rows, cols]), 1.0)
+    l_b = (counts / np.maximum(counts.sum(1, keepdims=True), 1)) @ table.reflectance
+    return ((r * (irr.E_dir_normal / np.pi)) @ m.T, (r * (irr.E_diffuse / np.pi)) @ m.T,
+            (l_b * r * (irr.E_global_horizontal / np.pi)) @ m.T)
 
 
 def _render_line(scan: _Scan, ctx: RenderContext, line: int) -> dict[str, np.ndarray]:
@@ -255,13 +434,12 @@ def _render_line(scan: _Scan, ctx: RenderContext, line: int) -> dict[str, np.nda
     out["radiance"] = np.zeros((samples, inst.bands), np.float32)
     if ctx.shutter_closed[line]:
         return out
-    pose = ctx.poses[line]
     k = ctx.oversampling ** 2
-    dirs = pixel_directions(inst, [pose], ctx.oversampling,
-                            rng=[line_rng(ctx.seed, STREAM_SUBPIXEL, line)]).reshape(-1, 3)
-    origin = np.array([pose.x_m, pose.y_m, pose.z_m], float)
-    L, hits, vis, F = _shade(scan, ctx, line, origin, dirs)
-    out["radiance"] = (L @ scan.bands.T).reshape(samples, k, inst.bands).mean(axis=1).astype(np.float32)
+    rays = _trace_line(scan, ctx, line)
+    hits = rays.hits
+    out["radiance"] = _shade(scan, ctx, line, rays).astype(np.float32)
+    vis, F = np.zeros(len(hits.hit)), np.full(len(hits.hit), np.nan)
+    vis[rays.h], F[rays.h] = rays.visibility, rays.sky_view
     hit = hits.hit.reshape(samples, k)
     n_hit = hit.sum(1)
     some = n_hit > 0

@@ -10,9 +10,13 @@ no masks or filter functions, so see-through texels are re-cast from the hit
 point; ``OCCLUDED`` answers -1 where nothing was hit (with ``output=1`` it is
 garbage, so it is never asked for).
 
-Shadow and sky rays use two Embree scenes: the *opaque* faces (no material
-map with NULL texels, zero transmittance), for which any hit ends the ray, and
-the *see-through* faces, walked hit by hit.
+Shadow and sky rays are walked hit by hit on the one scene, each layer one
+closest-hit query and one fused numba pass (``pass_layer``): an *opaque* face
+ends the ray, a see-through one multiplies its transmittance in (NULL texels
+pass). For shadow rays the see-through faces are those with a material map
+holding NULL texels and unmapped faces of transmitting materials; for sky
+rays only faces with NULL texels, and since those lie in a few objects, an
+any-hit query settles every sky ray that misses their boxes.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from embreex.mesh_construction import TriangleMesh
 
 from sim.scene.build import Scene
 from sim.scene.maps import MapStack
-from sim.tracer_kernels import hit_attributes, resolve_materials, surface_rays
+from sim.tracer_kernels import hit_attributes, pass_layer, rays_meeting_boxes, resolve_materials, surface_rays
 
 #: Transmittance below which a shadow ray counts as blocked.
 SHADOW_CUTOFF = 1e-3
@@ -105,16 +109,21 @@ class Tracer:
         see = np.where(fmm >= 0, map_see[np.clip(fmm, 0, None)] if len(map_see) else False,
                        tau[scene.face_material] > 0)
         self._full = _embree(V, F)
-        self._opaque_faces = np.flatnonzero(~see).astype(np.int32)
-        self._see_faces = np.flatnonzero(see).astype(np.int32)
-        self._opaque = _embree(V, F[self._opaque_faces]) if len(self._opaque_faces) else None
-        self._see = _embree(V, F[self._see_faces]) if len(self._see_faces) else None
-        # Sky rays stop at any non-NULL texel, so only faces with NULL texels need walking.
+        # Shadow rays end at opaque faces and multiply through the see-through ones; sky rays end at any
+        # non-NULL texel, so for them only faces with NULL texels are see-through.
+        self._shadow_opaque = ~see
         holed = (fmm >= 0) & (map_see[np.clip(fmm, 0, None)] if len(map_see) else False)
-        self._holed_faces = np.flatnonzero(holed).astype(np.int32)
-        unholed = np.flatnonzero(~holed)
-        self._holed = _embree(V, F[self._holed_faces]) if len(self._holed_faces) else None
-        self._unholed = _embree(V, F[unholed]) if len(unholed) and len(self._holed_faces) else None
+        self._sky_opaque = ~holed
+        self._holed_lo = self._holed_hi = None
+        if holed.any():
+            # One box per object with holes, padded for float32 rounding: a ray missing them all misses every hole.
+            objs = np.unique(scene.face_object[holed])
+            lo, hi = np.empty((len(objs), 3)), np.empty((len(objs), 3))
+            for k, o in enumerate(objs):
+                p = V[F[holed & (scene.face_object == o)].ravel()].astype(np.float64)
+                pad = 1e-3 + 1e-6 * np.abs(p).max()
+                lo[k], hi[k] = p.min(axis=0) - pad, p.max(axis=0) + pad
+            self._holed_lo, self._holed_hi = lo, hi
         self._uv = scene.uvs.astype(np.float32)
         self._faces = np.ascontiguousarray(scene.faces, np.int32)
         self._fmat = np.ascontiguousarray(scene.face_material, np.int32)
@@ -165,7 +174,6 @@ class Tracer:
         """Closest hits of rays (n, 3), (n, 3); unit directions expected. NULL texels are passed through."""
         O = np.ascontiguousarray(origins, np.float32)
         D = np.ascontiguousarray(directions, np.float32)
-        n = len(O)
         r = self._full.run(O, D, output=1)
         face = r["primID"]
         t_tot = r["tfar"].astype(np.float64)
@@ -191,69 +199,37 @@ class Tracer:
 
     def _hits(self, O, D, face, t, mat, uv):
         n = len(face)
-        hit = face >= 0
-        t = np.where(hit, t, np.inf)
-        P = O + np.where(hit, t, 0.0)[:, None] * D
-        normal, shading = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+        P, normal, shading = np.empty((n, 3)), np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
         obj, grp = np.empty(n, np.int32), np.empty(n, np.int16)
         tz = np.empty((n, self._K), np.float32)
         bm, bd, bo, bs, br, bt, bst = self._bmap
         tm, td, to, ts, trp, tt, _ = self._tmap
-        hit_attributes(face, D, uv, self._fn, self._tangents, self._fobj, self._fgrp, bm, bd, bo, bs, br, bt, bst,
-                       tm, td, to, ts, trp, tt, normal, shading, obj, grp, tz)
-        return Hits(hit=hit, t=t, point=P, normal=normal, shading_normal=shading, material=mat, object=obj,
+        hit_attributes(face, O, D, t, uv, self._fn, self._tangents, self._fobj, self._fgrp, bm, bd, bo, bs, br, bt,
+                       bst, tm, td, to, ts, trp, tt, P, normal, shading, obj, grp, tz)
+        return Hits(hit=face >= 0, t=t, point=P, normal=normal, shading_normal=shading, material=mat, object=obj,
                     group=grp, face=face, uv=uv, texture_z=tz)
 
     # -- shadow and sky rays ------------------------------------------------
-    def _pass_fraction(self, O, D, factor: np.ndarray, max_layers: int, solid, layered, layered_faces,
-                       small_layered: bool = False) -> np.ndarray:
-        """Fraction (n,) of each ray that gets out of the scene.
+    def _walk(self, O, D, todo, out, opaque, factor, max_layers: int, first=None):
+        """Walk rays ``todo`` of (O, D) hit by hit through the scene, updating their ``out`` (see ``pass_layer``).
 
-        One any-hit query on the whole scene settles most rays (they escape);
-        the occluded ones are 0 if a ``solid`` face is in the way, else walked
-        (with ``small_layered``, the solid faces are asked first and only rays
-        meeting the few layered faces are walked)
-        hit by hit through the ``layered`` faces, multiplying ``factor`` (per
-        material; NULL texels pass with 1) until below SHADOW_CUTOFF.
+        ``first`` is the closest-hit answer for all of (O, D) when the caller
+        already has it (the first layer). After ``max_layers`` layers, rays
+        still going count as blocked.
         """
-        out = np.ones(len(O))
-        if not len(O):
-            return out
-        if layered is None:
-            out[self._full.run(O, D, query="OCCLUDED") != -1] = 0.0
-            return out
-        if small_layered:
-            # Few layered faces (NULL-holed nets): solid first, then only rays that meet the layer.
-            todo = np.arange(len(O))
-            if solid is not None:
-                todo = np.flatnonzero(solid.run(O, D, query="OCCLUDED") == -1)
-                out[:] = 0.0
-                out[todo] = 1.0
-            todo = todo[layered.run(O[todo], D[todo], query="OCCLUDED") != -1]
-        else:
-            todo = np.flatnonzero(self._full.run(O, D, query="OCCLUDED") != -1)
-            if solid is not None and len(todo):
-                blocked = solid.run(O[todo], D[todo], query="OCCLUDED") != -1
-                out[todo[blocked]] = 0.0
-                todo = todo[~blocked]
-        Oc, Dc = O[todo], D[todo]
-        for _ in range(max_layers):
+        fm, data, off, shape, rep, tile, _ = self._mmap
+        Oc, Dc = O, D
+        for layer in range(max_layers):
             if not len(todo):
-                break
-            r = layered.run(Oc, Dc, output=1)
-            prim = r["primID"]
-            hit = prim >= 0
-            todo, Oc, Dc, prim = todo[hit], Oc[hit], Dc[hit], prim[hit]
-            mat, _ = self._materials_at(layered_faces[prim], r["u"][hit], r["v"][hit])
-            out[todo] *= np.where(mat < 0, 1.0, factor[np.clip(mat, 0, None)])
-            go = out[todo] > SHADOW_CUTOFF
-            out[todo[~go]] = 0.0
-            todo, Dc = todo[go], Dc[go]
-            P = Oc[go] + r["tfar"][hit][go, None] * Dc
-            Oc = (P + _offset(P)[:, None] * Dc).astype(np.float32)
-        else:
-            out[todo] = 0.0
-        return out
+                return
+            r = first if layer == 0 and first is not None else self._full.run(Oc, Dc, output=1)
+            n = len(todo)
+            On, Dn, tn = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.int64)
+            m = pass_layer(r["primID"], r["u"], r["v"], r["tfar"], Oc, Dc, todo, out, opaque, factor,
+                           SHADOW_CUTOFF, self._faces, self._uv, self._fmat, fm, data, off, shape, rep, tile,
+                           On, Dn, tn)
+            todo, Oc, Dc = tn[:m], On[:m], Dn[:m]
+        out[todo] = 0.0
 
     @staticmethod
     def _surface_rays(points, normals, k, rng=None, sun=None):
@@ -281,11 +257,17 @@ class Tracer:
         O, D, cos = self._surface_rays(points, normals, 0, sun=s / np.linalg.norm(s))
         vis = np.zeros(len(O))
         lit = np.flatnonzero(cos > 0)
-        if len(lit) == len(O):
-            return self._pass_fraction(O, D, self.transmittance, max_layers, self._opaque, self._see, self._see_faces)
-        if len(lit):
-            vis[lit] = self._pass_fraction(O[lit], D[lit], self.transmittance, max_layers,
-                                           self._opaque, self._see, self._see_faces)
+        if len(lit) < len(O):
+            O, D = O[lit], D[lit]
+        # Closest hits for all (not any-hit first): most rays escape, for which both cost the same, and the
+        # closest hit of a blocked ray is its first layer.
+        out = np.ones(len(O))
+        if len(O) and self._shadow_opaque.all():
+            out[self._full.run(O, D, query="OCCLUDED") != -1] = 0.0
+        elif len(O):
+            self._walk(O, D, np.arange(len(O)), out, self._shadow_opaque, self.transmittance, max_layers,
+                       first=self._full.run(O, D, output=1))
+        vis[lit] = out
         return vis
 
     def sky_view(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator, *,
@@ -296,8 +278,16 @@ class Tracer:
         standard error is sqrt(F (1 - F) / n_rays). Any non-NULL face blocks.
         """
         O, D, _ = self._surface_rays(points, normals, n_rays, rng)
-        free = self._pass_fraction(O, D, np.zeros(len(self.scene.material_names)), max_layers,
-                                   self._unholed, self._holed, self._holed_faces, small_layered=True)
+        free = np.ones(len(O))
+        if len(O):
+            occluded = self._full.run(O, D, query="OCCLUDED") != -1
+            free[occluded] = 0.0
+            if self._holed_lo is not None:
+                # Only a ray that meets a holed object's box can have passed a NULL texel: walk those.
+                todo = rays_meeting_boxes(O, D, occluded, self._holed_lo, self._holed_hi)
+                free[todo] = 1.0
+                self._walk(O[todo], D[todo], todo, free, self._sky_opaque, np.zeros(len(self.scene.material_names)),
+                           max_layers)
         return free.reshape(len(points), n_rays).mean(axis=1)
 
     def background(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator

@@ -55,15 +55,94 @@ def resolve_materials(prim, bu, bv, faces, uvs, face_material, face_mmap, mdata,
 
 
 @njit(cache=True)
-def hit_attributes(face, D, uv, fn, tangents, face_object, face_group, face_bmap, bdata, boff, bshape, brep, btile,
+def pass_layer(prim, bu, bv, tfar, O, D, todo, out, opaque, factor, cutoff, faces, uvs, face_material, face_mmap,
+               mdata, moff, mshape, mrep, mtile, O_next, D_next, todo_next):
+    """One layer of the walk of rays ``todo`` through see-through faces; returns how many go on.
+
+    Per ray (closest hit ``prim`` of origin ``O``, direction ``D``): a miss
+    leaves ``out[todo]`` as it is; an ``opaque`` face sets it to 0; a texel of
+    material m multiplies it by ``factor[m]`` (NULL texels pass with 1) and
+    sets it to 0 once it is at or below ``cutoff``. Rays that go on are
+    re-cast from just beyond the hit (tnear is 0) into the ``*_next`` arrays.
+    """
+    m = 0
+    for i in range(prim.shape[0]):
+        f = prim[i]
+        if f < 0:
+            continue
+        j = todo[i]
+        if opaque[f]:
+            out[j] = 0.0
+            continue
+        k = face_mmap[f]
+        if k >= 0:
+            w1, w2 = bu[i], bv[i]
+            w0 = 1.0 - w1 - w2
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            u = w0 * uvs[a, 0] + w1 * uvs[b, 0] + w2 * uvs[c, 0]
+            v = w0 * uvs[a, 1] + w1 * uvs[b, 1] + w2 * uvs[c, 1]
+            jt, nb = _texel_index(k, u, v, moff, mshape, mrep, mtile)
+            mat = int(mdata[jt])
+        else:
+            mat = face_material[f]
+        if mat >= 0:
+            out[j] *= factor[mat]
+            if out[j] <= cutoff:
+                out[j] = 0.0
+                continue
+        t = tfar[i]
+        px, py, pz = O[i, 0] + t * D[i, 0], O[i, 1] + t * D[i, 1], O[i, 2] + t * D[i, 2]
+        eps = 1e-4 + 4e-7 * (abs(px) + abs(py) + abs(pz))
+        O_next[m, 0], O_next[m, 1], O_next[m, 2] = px + eps * D[i, 0], py + eps * D[i, 1], pz + eps * D[i, 2]
+        D_next[m, 0], D_next[m, 1], D_next[m, 2] = D[i, 0], D[i, 1], D[i, 2]
+        todo_next[m] = j
+        m += 1
+    return m
+
+
+@njit(cache=True)
+def rays_meeting_boxes(O, D, occluded, lo, hi):
+    """Indices of the ``occluded`` rays whose half-line meets any box ``lo``-``hi`` (nb, 3) (slab test)."""
+    idx = np.empty(O.shape[0], np.int64)
+    m = 0
+    for i in range(O.shape[0]):
+        if not occluded[i]:
+            continue
+        for b in range(lo.shape[0]):
+            t0, t1 = 0.0, np.inf
+            for q in range(3):
+                o, d = np.float64(O[i, q]), np.float64(D[i, q])
+                if d == 0.0:
+                    if o < lo[b, q] or o > hi[b, q]:
+                        t0 = np.inf
+                        break
+                else:
+                    ta, tb = (lo[b, q] - o) / d, (hi[b, q] - o) / d
+                    if ta > tb:
+                        ta, tb = tb, ta
+                    t0, t1 = max(t0, ta), min(t1, tb)
+            if t0 <= t1:
+                idx[m] = i
+                m += 1
+                break
+    return idx[:m]
+
+
+@njit(cache=True)
+def hit_attributes(face, O, D, t, uv, fn, tangents, face_object, face_group, face_bmap, bdata, boff, bshape, brep, btile,
                    bstrength, face_tmap, tdata, toff, tshape, trep, ttile,
-                   normal_out, shading_out, obj_out, group_out, tz_out):
-    """Normals facing the ray (geometric and bump-mapped), object, group, texture z-scores."""
+                   point_out, normal_out, shading_out, obj_out, group_out, tz_out):
+    """Hit points, normals facing the ray (geometric and bump-mapped), object, group, texture z-scores.
+
+    ``t`` [m] becomes inf where the ray missed (face < 0), whose point is the origin.
+    """
     K = tz_out.shape[1]
     for i in range(face.shape[0]):
         f = face[i]
         if f < 0:
+            t[i] = np.inf
             for q in range(3):
+                point_out[i, q] = O[i, q]
                 normal_out[i, q] = 0.0
                 shading_out[i, q] = 0.0
             obj_out[i] = -1
@@ -71,6 +150,8 @@ def hit_attributes(face, D, uv, fn, tangents, face_object, face_group, face_bmap
             for b in range(K):
                 tz_out[i, b] = np.nan
             continue
+        for q in range(3):
+            point_out[i, q] = O[i, q] + t[i] * D[i, q]
         nx, ny, nz = fn[f, 0], fn[f, 1], fn[f, 2]
         sgn = -1.0 if nx * D[i, 0] + ny * D[i, 1] + nz * D[i, 2] > 0 else 1.0
         sx, sy, sz = nx, ny, nz

@@ -362,10 +362,10 @@ def _folds(shape, mask, block: int) -> list[np.ndarray]:
 
 
 class _Selector:
-    def __init__(self, prob: _Problem, cands, *, bic_threshold, min_chi2_gain, max_effects, log):
-        self.prob, self.cands = prob, cands
+    def __init__(self, prob: _Problem, cands, *, bic_threshold, min_chi2_gain, max_effects,
+                 stop_at_noise=True):
+        self.prob, self.cands, self.stop_at_noise = prob, cands, stop_at_noise
         self.bic_threshold, self.min_chi2_gain, self.max_effects = bic_threshold, min_chi2_gain, max_effects
-        self.log = log
 
     def _score(self, fit: _Fit, ssr0: float, mask, k_before: int) -> None:
         prob = self.prob
@@ -394,18 +394,19 @@ class _Selector:
             gain += prob.ssr(self.chain, test)[0] - prob.ssr(self.chain + [f.pair], test)[0]
         return gain
 
-    def run(self, mask) -> tuple[list[_Fit], list[dict]]:
+    def run(self, mask, start: list[_Fit] = ()) -> tuple[list[_Fit], list[dict]]:
+        """Greedy forward selection from the effects ``start`` (refit on ``mask``), then backward elimination."""
         prob = self.prob
         bands = prob.m.shape[2]
         n = int(mask.sum()) * bands
-        self.fits: list[_Fit] = []
-        self.chain = []
+        self.fits: list[_Fit] = _joint(prob, list(start), mask) if start else []
+        self.chain = [f.pair for f in self.fits]
         table = []
         for rnd in range(self.max_effects):
             k_before = sum(len(f.x) for f in self.fits)
             ssr0 = prob.ssr(self.chain, mask)[0]
             chi2 = ssr0 / max(n - k_before, 1)
-            if chi2 <= 1.0 + 3.0 * math.sqrt(2.0 / n):
+            if self.stop_at_noise and chi2 <= 1.0 + 3.0 * math.sqrt(2.0 / n):
                 break
             chosen = {f.cand.label for f in self.fits}
             scored = []
@@ -657,12 +658,11 @@ def _where(profile: np.ndarray, offset: int = 0) -> str:
     return f"{idx.min() + offset}-{idx.max() + offset}"
 
 
-def _unexplained(w_after, resid_after, prob, ctx, valid, n_params, diag_after) -> dict:
+def _unexplained(w_after, resid_after, chi2, ctx, valid, diag_after) -> dict:
     closed = ctx.shutter_closed
     bands = w_after.shape[2]
     open_valid = valid & ~closed[:, None]
     n = int(valid.sum()) * bands
-    chi2 = float((w_after[valid] ** 2).sum()) / max(n - n_params, 1)
     tol = max(0.02, 5.0 * math.sqrt(2.0 / n))
     wo = w_after[open_valid]
     mean_w = wo.mean(axis=0)
@@ -720,7 +720,8 @@ def _effect_entry(fit: _Fit, ctx: Context) -> dict:
 
 def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL, rerender=None, seed: int = 0,
               synthetic_noise=None, valid=None, bic_threshold: float = 10.0, min_chi2_gain: float = 0.002,
-              max_effects: int = 6, rerender_step: dict | None = None) -> AttributionResult:
+              max_effects: int = 6, rerender_step: dict | None = None,
+              stop_at_noise: bool = True) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
     ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
@@ -731,6 +732,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     noise [counts] the synthetic was rendered with (recommended: unbiased fits
     of blur and shifts). ``valid``: ``(lines, samples)`` pixels to use.
     ``min_chi2_gain``: an effect must lower chi2/dof by at least this much.
+    ``stop_at_noise``: stop as soon as chi2/dof is within 3 sigma of 1 (off:
+    every candidate is fitted and must fail BIC / held-out blocks on its own).
     """
     m = np.asarray(measured_counts, np.float64)
     s = np.asarray(synthetic_counts, np.float64)
@@ -758,7 +761,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     cands = _candidates(candidates, ctx, valid, coreg["line_shift_px"])
     table = []
     selector = _Selector(prob, cands, bic_threshold=bic_threshold, min_chi2_gain=min_chi2_gain,
-                         max_effects=max_effects, log=table)
+                         max_effects=max_effects, stop_at_noise=stop_at_noise)
 
     ssr_before, _, w_before = prob.ssr([], valid)
     n_all = int(valid.sum()) * bands
@@ -779,7 +782,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
             blobs += found
             for b in found:
                 used &= ~ndimage.binary_dilation(b["mask"], iterations=2)
-            fits, t = selector.run(used)
+            fits, t = selector.run(used, start=fits)
             table += t
 
     chain = [f.pair for f in fits]
@@ -824,7 +827,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     resid_before, resid_after = m - s, m - model_after
     diag_before = _diagnostics(resid_before, w_before, prob, ctx, valid)
     diag_after = _diagnostics(resid_after, w_after, prob, ctx, valid)
-    unexplained = _unexplained(w_after, resid_after, prob, ctx, valid, k_total, diag_after)
+    unexplained = _unexplained(w_after, resid_after, chi2_after, ctx, valid, diag_after)
     cov = prob.cov_resid
     diagnostics.update({
         "before": diag_before, "after": diag_after, "candidates": table,

@@ -133,8 +133,11 @@ def start_all(configs: EmulatorConfigs, *, seed: int = 0, scene_source_factory: 
             procs[d], pipes[d] = p, parent
         addresses = {}
         for d in devices:
-            if not pipes[d].poll(START_TIMEOUT_S):
-                raise EmulatorError(f"{d} emulator: no address within {START_TIMEOUT_S:.0f} s")
+            # A scene source that pre-renders its world says how long the spectrometer may take to come up.
+            limit = max(START_TIMEOUT_S, getattr(scene_source_factory, "start_timeout_s", 0.0)) \
+                if d == "spectrometer" else START_TIMEOUT_S
+            if not pipes[d].poll(limit):
+                raise EmulatorError(f"{d} emulator: no address within {limit:.0f} s")
             try:
                 status, value = pipes[d].recv()
             except EOFError:

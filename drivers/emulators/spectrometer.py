@@ -58,8 +58,11 @@ class LineScanner:
                 return "ERR bands or pixels out of range"
             if not (100 <= s["line_period_us"] <= 10_000_000 and 1 <= s["integration_us"] <= s["line_period_us"]):
                 return "ERR need 100 <= line_period_us <= 1e7 and 1 <= integration_us <= line_period_us"
-            self.settings = s
-            self.source = self.factory(bands=s["bands"], pixels=s["pixels"], config=self.cfg, seed=self.seed)
+            try:
+                source = self.factory(bands=s["bands"], pixels=s["pixels"], config=self.cfg, seed=self.seed)
+            except ValueError as e:
+                return f"ERR {e}"
+            self.settings, self.source = s, source
             self.state_name = "configured"
             return "OK"
         if cmd == "ARM":
@@ -133,6 +136,9 @@ class LineScanner:
 
 
 def serve(cfg: SpectrometerConfig, seed: int = 0, scene_source_factory: SceneSourceFactory | None = None):
+    if hasattr(scene_source_factory, "prepare"):
+        scene_source_factory.prepare()  # build the world before the address is announced: no line is late for it
+
     async def _serve(state: SharedState, announce, stop: asyncio.Event) -> None:
         scanner = LineScanner(cfg, state, seed, scene_source_factory or pattern_source)
 

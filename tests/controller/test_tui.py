@@ -25,10 +25,10 @@ def controller_process(tmp_path):
     out = tmp_path / "runs"
     p = subprocess.Popen([sys.executable, "-m", "controller.cli", "schedule", "--emulated", "--quick", "--run-now",
                           "--out", str(out), "--socket", str(sock), "--seed", "4"], cwd=ROOT,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"), start_new_session=True)
     t0 = time.monotonic()
     while not sock.exists():
-        assert p.poll() is None, p.stderr.read()
+        assert p.poll() is None, (tmp_path / "stderr.txt").read_text()
         assert time.monotonic() - t0 < 60, "the controller did not open its socket"
         time.sleep(0.05)
     yield p, sock, out
@@ -44,7 +44,7 @@ def controller_process(tmp_path):
 async def until(pilot, pred, timeout=60.0):
     t0 = time.monotonic()
     while not pred():
-        assert time.monotonic() - t0 < timeout, "condition not reached"
+        assert time.monotonic() - t0 < timeout, f"condition not reached: {pilot.app.sub_title} {pilot.app.status}"
         await pilot.pause(0.1)
 
 

@@ -23,7 +23,7 @@ import pytest
 from spectral import envi
 
 from controller import records
-from controller.collect import Controller, build_devices, device_configs
+from controller.collect import Controller, build_devices, device_configs, fair_weather
 from controller.collection_config import CollectionConfig
 from controller.config import config_path, load
 from drivers.emulators.launcher import start_all
@@ -43,7 +43,7 @@ def small_instrument() -> Instrument:
 
 @pytest.fixture(scope="module")
 def emulators():
-    cfgs = device_configs()
+    cfgs = fair_weather(device_configs())
     with start_all(cfgs, seed=3) as emus:
         yield cfgs, emus
 

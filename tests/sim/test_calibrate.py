@@ -88,7 +88,7 @@ def test_saturated_values_are_flagged_with_their_lines_and_bands_and_kept(misi):
 def test_bad_bands_come_from_bbl(misi):
     _, counts, closed, _ = _scan(misi, noise=False)
     bbl = misi.good_bands("vis").astype(int)
-    cal, flags = calibrate(counts, closed, misi.gain, bbl)
+    cal, flags = calibrate(counts, closed, misi.gain, bbl, bit_depth=12)
     assert flags.bad_bands.sum() == misi.bands - 28
     np.testing.assert_array_equal(flags.bad_bands, bbl == 0)
     assert np.isfinite(cal).all()                  # bad bands are calibrated too and only flagged
@@ -98,12 +98,12 @@ def test_calibrate_refuses_inconsistent_input(misi):
     _, counts, closed, _ = _scan(misi, noise=False)
     bbl = misi.good_bands().astype(int)
     with pytest.raises(ValueError, match="shutter_closed: 59 flags for 60 lines"):
-        calibrate(counts, closed[:-1], misi.gain, bbl)
+        calibrate(counts, closed[:-1], misi.gain, bbl, bit_depth=12)
     with pytest.raises(ValueError, match="method"):
-        calibrate(counts, closed, misi.gain, bbl, method="middle")
+        calibrate(counts, closed, misi.gain, bbl, method="middle", bit_depth=12)
     with pytest.raises(ValueError, match="gain: 69 values"):
-        calibrate(counts, closed, misi.gain[:-1], bbl)
+        calibrate(counts, closed, misi.gain[:-1], bbl, bit_depth=12)
     no_end = closed.copy()
     no_end[-10:] = False
     with pytest.raises(ValueError, match="no dark lines at the end"):
-        calibrate(counts, no_end, misi.gain, bbl, method="interpolate")
+        calibrate(counts, no_end, misi.gain, bbl, method="interpolate", bit_depth=12)

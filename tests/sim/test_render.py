@@ -15,6 +15,7 @@ from controller.config import config_path, load
 from sim.atmosphere import Atmosphere
 from sim.calibrate import calibrate
 from sim.instrument import Instrument
+from sim.materials import MATERIALS as LIBRARY
 from sim.materials import material_table
 from sim.pose import Mount, mount_pose
 from sim.render import BuiltWorld, RenderContext, counts_lines, render_lines, render_scan
@@ -27,7 +28,13 @@ MATERIALS = ("grass_canopy", "dirt", "white_tarp")
 
 
 class PlaneAndBoxTracer:
-    """Ground z = 0 (dirt for x < 5 m, grass beyond; object 0) and a white box (object 1), as sim.tracer.Tracer."""
+    """Ground z = 0 (dirt for x < 5 m, grass beyond; object 0) and a white box (object 1), as sim.tracer.Tracer.
+
+    ``textured``: a texture map on the ground whose z-score is +2 north of y = 0 and -2 south of it.
+    """
+
+    def __init__(self, textured: bool = False):
+        self.textured = textured
 
     def trace(self, origins, directions):
         O, D = np.asarray(origins, float), np.asarray(directions, float)
@@ -50,7 +57,9 @@ class PlaneAndBoxTracer:
         return SimpleNamespace(hit=hit, t=np.where(hit, t, np.inf), point=P, normal=normal.astype(np.float32),
                                shading_normal=normal.astype(np.float32),
                                material=np.where(hit, material, -1).astype(np.int32),
-                               object=np.where(hit, on_box.astype(int), -1).astype(np.int32))
+                               object=np.where(hit, on_box.astype(int), -1).astype(np.int32),
+                               texture_z=np.where(hit & ~on_box & self.textured, np.where(P[:, 1] > 0, 2.0, -2.0),
+                                                  np.nan)[:, None].astype(np.float32))
 
     def _from(self, points, normals):
         return np.asarray(points, float) + 1e-6 * np.asarray(normals, float)
@@ -69,8 +78,11 @@ class PlaneAndBoxTracer:
 
 @dataclass(frozen=True)
 class PlaneAndBox:
+    textured: bool = False
+
     def build(self) -> BuiltWorld:
-        return BuiltWorld(PlaneAndBoxTracer(), material_table(MATERIALS))
+        library = tuple(LIBRARY[m] for m in MATERIALS) if self.textured else None
+        return BuiltWorld(PlaneAndBoxTracer(self.textured), material_table(MATERIALS), library)
 
 
 LINES, DARK = 16, 2
@@ -123,12 +135,15 @@ def test_counts_are_bit_identical_whatever_the_blocks(context, whole):
     assert np.array_equal(render_scan(context, chunk_lines=5)["counts"], full[0])
 
 
+@pytest.mark.timeout(180)
 def test_a_dask_local_cluster_render_equals_the_local_one(context, whole):
-    distributed = pytest.importorskip("distributed")
+    import distributed
+
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  host="127.0.0.1") as cluster, distributed.Client(cluster) as client:
+                                  host="127.0.0.1", timeout=60) as cluster, distributed.Client(cluster) as client:
         chunks = [range(0, 5), range(5, 11), range(11, LINES)]
         futures = client.map(render_lines, [context] * len(chunks), chunks, pure=False)
+        distributed.wait(futures, timeout=120)
         parts = client.gather(futures)
     _same(whole, {k: np.concatenate([p[k] for p in parts]) for k in whole})
 
@@ -202,3 +217,26 @@ def test_context_rejects_inconsistent_records(context):
         replace(context, shutter_closed=context.shutter_closed[:-1])
     with pytest.raises(ValueError, match="line 16 outside"):
         render_lines(context, [16])
+
+
+def test_tabulated_band_responses_replace_the_gaussians(context, whole):
+    inst = context.instrument
+    nm = np.arange(300.0, 1200.0, 0.5)
+    sigma = np.asarray(inst.band_fwhm_nm)[:, None] / (2 * np.sqrt(2 * np.log(2)))
+    gauss = np.exp(-0.5 * ((nm[None, :] - np.asarray(inst.band_center_nm)[:, None]) / sigma) ** 2)
+    same = render_lines(replace(context, spectral_response=(nm, gauss)), [6, 7])["radiance"]
+    np.testing.assert_allclose(same, whole["radiance"][6:8], rtol=2e-3)
+    # A response moved 10 nm to the red sees a different spectrum.
+    moved = render_lines(replace(context, spectral_response=(nm + 10.0, gauss)), [6, 7])["radiance"]
+    assert np.abs(moved / whole["radiance"][6:8] - 1).max() > 0.01
+
+
+def test_texture_maps_pick_from_the_material_family(context, whole):
+    # Lines 5-6 look north of the box's axis (azimuth < 90 deg: texels z = +2), lines 11-12 south (z = -2).
+    lines = [5, 6, 11, 12]
+    textured = render_lines(replace(context, world=PlaneAndBox(textured=True)), lines)["radiance"]
+    b = context.instrument.band_index([850.0])[0]
+    ratio = textured[..., b] / whole["radiance"][lines][..., b]
+    ground = (whole["material"][lines] >= 0) & (whole["object"][lines] == 0) & (whole["shadow"][lines] == 0)
+    assert ground[:2].sum() > 10 and ground[2:].sum() > 10
+    assert np.all(ratio[:2][ground[:2]] > 1.01) and np.all(ratio[2:][ground[2:]] < 0.99)

@@ -137,3 +137,72 @@ def test_background_sampler_returns_hits_of_cosine_rays():
     assert D.shape == (1, 500, 3) and np.all(D[..., 2] > 0)
     assert {s.object_names[o] for o in h.object[h.hit]} == {"ceiling"}
     assert h.hit.mean() > 0.9
+
+
+def layered_scene():
+    """Floor under two leaf layers, a net with a NULL half, a grass blade bank and an opaque roof."""
+    img = np.zeros((4, 4), np.int32)
+    img[:, :2] = -1
+    net_cfg = MapConfig(rows=4, cols=4, wrap="clamp")
+    net = quad([(-4, 2, 1.5), (4, 2, 1.5), (4, 6, 1.5), (-4, 6, 1.5)], "camo_net")
+    leaves = [quad([(-4 + 0.3 * k, -2, 1 + 0.4 * k), (4, -2, 1 + 0.4 * k), (4, 2, 1 + 0.4 * k),
+                    (-4 + 0.3 * k, 2, 1 + 0.4 * k)], "deciduous_leaf") for k in range(4)]
+    blades = [quad([(x, -6, 0), (x, -2, 0), (x, -2, 0.8), (x, -6, 0.8)], "grass_blade")
+              for x in np.linspace(-3.9, 3.9, 9)]
+    roof = quad([(1, -7, 2.5), (3, -7, 2.5), (3, 7, 2.5), (1, 7, 2.5)], "shingle_roof")
+    floor = plane_z(0.0, 30.0, "dirt")
+    items = [(floor, "floor", "terrain", None), (roof, "roof", "shed", None),
+             (net, "net", "camo_net", MaterialImage(img, ("camo_net",), net_cfg))]
+    items += [(p, f"leaf{k}", "tree", None) for k, p in enumerate(leaves)]
+    items += [(p, f"blade{k}", "grass", None) for k, p in enumerate(blades)]
+    s = scene_from_parts(items)
+    tau = np.zeros(len(s.material_names))
+    tau[s.material_index("deciduous_leaf")] = 0.5
+    tau[s.material_index("grass_blade")] = 0.3
+    return s, tau
+
+
+def test_sun_visibility_equals_a_walk_with_closest_hits():
+    # Reference: the public closest-hit trace (which passes NULL texels) walked layer by layer,
+    # an opaque face ending the ray; the tracer's fused walk must give the same products.
+    s, tau = layered_scene()
+    tr = Tracer(s, tau)
+    g = np.linspace(-5.83, 5.91, 61)
+    P = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    P = np.column_stack([P, np.zeros(len(P))])
+    N = np.tile([0, 0, 1.0], (len(P), 1))
+    seen = set()
+    for sun in ([0.31, 0.12, 0.94], [-0.5, 0.2, 0.6], [0.05, -0.7, 0.4]):
+        sun = np.array(sun) / np.linalg.norm(sun)
+        vis = tr.sun_visibility(P, N, sun)
+        O = P + 4 * (1e-4 + 4e-7 * np.abs(P).sum(1))[:, None] * N
+        D = np.tile(sun, (len(P), 1))
+        ref = np.ones(len(P))
+        go = np.arange(len(P))
+        for _ in range(32):
+            h = tr.trace(O[go], D[go])
+            go, h_mat, h_pt = go[h.hit], h.material[h.hit], h.point[h.hit]
+            opaque = tau[h_mat] == 0
+            ref[go[opaque]] = 0.0
+            go, h_mat, h_pt = go[~opaque], h_mat[~opaque], h_pt[~opaque]
+            ref[go] *= tau[h_mat]
+            cut = ref[go] <= 1e-3
+            ref[go[cut]] = 0.0
+            go, h_pt = go[~cut], h_pt[~cut]
+            O[go] = h_pt + (1e-4 + 4e-7 * np.abs(h_pt).sum(1))[:, None] * D[go]
+        assert len(go) == 0
+        np.testing.assert_allclose(vis, ref, rtol=1e-12, atol=0)
+        seen |= set(np.round(vis, 12))
+    assert {0.0, 1.0, 0.5, 0.25, 0.125, 0.3} <= seen
+
+
+def test_sky_view_equals_misses_of_closest_hit_rays():
+    s, tau = layered_scene()
+    tr = Tracer(s, tau)
+    P = np.array([[x, y, 0.0] for x in (-3.0, -1.0, 0.5, 2.0, 3.5) for y in (-4.0, 0.0, 3.0, 4.0, 8.0)])
+    N = np.tile([0, 0, 1.0], (len(P), 1))
+    F = tr.sky_view(P, N, 256, np.random.default_rng(5))
+    O, D, _ = tr._surface_rays(P, N, 256, np.random.default_rng(5))
+    ref = (~tr.trace(O, D).hit).reshape(len(P), 256).mean(1)
+    np.testing.assert_array_equal(F, ref)
+    assert F.min() < 0.5 < F.max()

@@ -1,0 +1,88 @@
+"""Collection timing against the emulators: a full 1600-line scan (800 pixels, 70 bands) at 20 Hz and
+at 100 Hz, through the real drivers and the controller's plan, written to a temporary record.
+
+Prints, per rate: missed lines (goal 0); the median and p99 error of the recorded line intervals
+against the line period (the stamps follow the spectrometer's clock); the same for the host's
+arrival times (how evenly the controller takes lines in, the baseline a host-clock stamp would have);
+the encoder poll round trip and the angle error bound it gives (v * rtt / 2, in IFOVs).
+The headline (last line) is the 20 Hz p99 line-interval error.
+
+    .venv/bin/python benchmarks/collection.py [--lines 1600]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from controller import records
+from controller.collect import Controller, build_devices, device_configs, fair_weather
+from controller.collection_config import CollectionConfig
+from controller.config import config_path, load
+from drivers.emulators.launcher import start_all
+from sim.instrument import Instrument
+from sim.site import Site
+
+CFG = config_path("collection", "hourly.toml")
+
+
+async def one_scan(cfgs, emus, ins: Instrument, out: Path) -> dict:
+    cfg = load(CFG, CollectionConfig)
+    site = load(config_path("site", "microscene.toml"), Site)
+    ctl = Controller(build_devices(cfgs, emus.addresses), config=cfg, config_file=CFG, instrument=ins, site=site,
+                     out_root=out, socket_path=None, quick=False)
+    await ctl.start()
+    try:
+        folder, outcome = await ctl.collect()
+    finally:
+        await ctl.stop()
+    if outcome.exit_status != "success":
+        raise SystemExit(f"collection at {ins.line_rate_hz:g} Hz: {outcome.exit_status}: {outcome.reason}")
+    acq = ctl.context.acquisition
+    rec = records.read_record(folder)
+    period = 1.0 / ins.line_rate_hz
+    stamp_err = np.abs(np.diff(rec.utc_s) - period)
+    arrival_err = np.abs(np.diff(np.asarray(acq.arrival_mono)) - period)
+    idx = np.array([int(round(t / period)) for t in (rec.utc_s - rec.utc_s[0])])
+    expected = int(idx[-1]) + 1
+    rtt = np.asarray(acq.encoder_rtt_s)
+    return {"missed": expected - rec.lines, "dropped": acq.dropped, "lines": rec.lines,
+            "stamp_med_ms": 1e3 * np.median(stamp_err), "stamp_p99_ms": 1e3 * np.percentile(stamp_err, 99),
+            "arrival_med_ms": 1e3 * np.median(arrival_err), "arrival_p99_ms": 1e3 * np.percentile(arrival_err, 99),
+            "rtt_med_ms": 1e3 * np.median(rtt),
+            "angle_err_ifov": ins.angular_velocity_deg_s * np.median(rtt) / 2 / ins.ifov_deg}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--lines", type=int, default=1600)
+    args = ap.parse_args()
+    base = load(config_path("sensors", "misi.toml"), Instrument)
+    cfgs = fair_weather(device_configs())
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp, start_all(cfgs, seed=5) as emus:
+        for rate in (100.0, 20.0):
+            ins = dataclasses.replace(base, line_rate_hz=rate, lines_per_scan=args.lines,
+                                      sweep_deg=base.sweep_deg * args.lines / base.lines_per_scan)
+            results[rate] = asyncio.run(one_scan(cfgs, emus, ins, Path(tmp)))
+    for rate in (100.0, 20.0):
+        r, tag = results[rate], f"{rate:g}hz"
+        print(f"lines_{tag}={r['lines']}")
+        print(f"missed_lines_{tag}={r['missed']}")
+        print(f"arrival_interval_error_median_ms_{tag}={r['arrival_med_ms']:.3f}")
+        print(f"arrival_interval_error_p99_ms_{tag}={r['arrival_p99_ms']:.3f}")
+        print(f"encoder_rtt_median_ms_{tag}={r['rtt_med_ms']:.3f}")
+        print(f"angle_error_bound_ifov_{tag}={r['angle_err_ifov']:.4f}")
+        print(f"line_interval_error_median_ms_{tag}={r['stamp_med_ms']:.3f}")
+        if rate != 20.0:
+            print(f"line_interval_error_p99_ms_{tag}={r['stamp_p99_ms']:.3f}")
+    print(f"line_interval_error_p99_ms_20hz={results[20.0]['stamp_p99_ms']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,193 @@
+"""``microscene loop RECORD [--json]``: close the loop on one collection.
+
+1. Makes whatever derived products are missing (the twin, the calibration, the validation).
+2. Attributes the residual between measured and synthetic raw counts (dark lines
+   included: they tell shutter-dependent effects from gain) to effects of the
+   library (``validation.attribution`` on ``sim.effects``), or reports it as
+   unexplained.
+3. Writes the fitted effects as ``loop/model.toml`` (loadable as a truth-style
+   profile by later renders of this site), re-makes the twin with them
+   (``loop/raw``, ``loop/calibrated``), re-runs every validation metric on it,
+   and writes ``loop/loop.json`` (effects with params, ci, delta_bic; unexplained;
+   error before and after in radiance, overall RMS and per band; the metrics
+   before and after) and a section of the report.
+
+``sun_azimuth`` needs three re-renders of the twin; it is a candidate only with
+``--rerender`` (the demo-sized loop leaves it out to stay within its time).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller import envi
+from controller.records import RecordError, read_record
+
+
+def add_arguments(p) -> None:
+    p.add_argument("record", help="the record folder")
+    p.add_argument("--json", action="store_true", help="print loop.json on stdout")
+    p.add_argument("--rerender", action="store_true", help="also consider sun_azimuth (three re-renders of the twin)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.nanmean(a ** 2)))
+
+
+def radiance_error(measured: np.ndarray, synthetic: np.ndarray, open_lines: np.ndarray, bbl: np.ndarray) -> dict:
+    """RMS difference [W m-2 sr-1 um-1] over the open-shutter lines and good bands, overall and per band."""
+    d = (measured[open_lines] - synthetic[open_lines]).astype(np.float64)
+    per_band = np.sqrt(np.nanmean(d ** 2, axis=(0, 1)))
+    return {"rms": _rms(d[..., bbl]), "per_band": [None if not g else float(v) for v, g in zip(per_band, bbl)],
+            "mean_bias": float(np.nanmean(d[..., bbl]))}
+
+
+def model_toml(effects: list[dict], record: Path) -> str:
+    """The fitted effects as a TOML profile (``sim.truth_profile.TruthProfile`` shape)."""
+    out = [f'# Effects the closed loop found in {record} that the model lacked.',
+           'name = "model-effects"', f'description = "fitted by microscene loop on {record.name}"', ""]
+    for e in effects:
+        if e["name"] == "missing_object":
+            continue  # a localised object is added to the scene by a person, not by a parameter
+        out.append("[[effects]]")
+        out.append(f'name = "{e["name"]}"')
+        params = {k: v for k, v in e["params"].items() if isinstance(v, (int, float))}
+        if "material" in e["params"]:
+            out.append(f'material = "{e["params"]["material"]}"')
+        out.append("params = { " + ", ".join(f"{k} = {float(v):.6g}" for k, v in params.items()) + " }")
+        out.append("")
+    return "\n".join(out) + "\n"
+
+
+def effects_context(rec, inst, model_ctx, material, names, range_m):
+    from sim.effects import Context
+
+    return Context(shutter_closed=rec.shutter_closed, bias=np.asarray(model_ctx.bias_counts, float),
+                   gain=np.asarray(inst.gain, float), wavelength_nm=np.asarray(inst.band_center_nm, float),
+                   line_rate_hz=inst.line_rate_hz, material=material, material_names=tuple(names),
+                   noise_covariance=model_ctx.covariance(), range_m=range_m)
+
+
+def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> dict:
+    from controller import calibrate as cal
+    from controller import render, validate
+    from controller.products import instrument_of
+    from sim.calibrate import calibrate
+    from sim.sensor import line_noise
+    from validation.attribution import ALL, attribute
+    from validation.pipeline import validate_pair
+
+    t0 = time.perf_counter()
+    record = Path(record)
+    validate.ensure_products(record, log)
+    if not (record / "validation" / "metrics.json").exists():
+        log("loop: validating the pair first")
+        validate.run(record, quick=True, seed=seed, log=log)
+    rec = read_record(record)
+    inst = instrument_of(rec)
+    model_ctx = render.build_context(rec)
+    measured = np.asarray(rec.cube, np.float64)
+    synthetic = np.asarray(envi.open_cube(record / "sim" / "raw.hdr"), np.float64)
+    material = np.asarray(envi.open_cube(record / "sim" / "material.hdr"))[:, :, 0].astype(int)
+    range_m = np.asarray(envi.open_cube(record / "sim" / "range_m.hdr"))[:, :, 0].astype(float)
+    truth = json.loads((record / "sim" / "truth.json").read_text())
+    names = [truth["materials"][str(i)] for i in range(len(truth["materials"]))]
+    ctx = effects_context(rec, inst, model_ctx, material, names, range_m)
+    noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
+    candidates = [c for c in ALL if rerender or c != "sun_azimuth"]
+    hook = None
+    if rerender:
+        def hook(name, params):
+            from dataclasses import replace
+            site = replace(model_ctx.site, north_azimuth_deg=model_ctx.site.north_azimuth_deg + params["d_phi_deg"])
+            out = record / ".loop-rerender"
+            render.run(record, ctx=replace(model_ctx, site=site), out_name=out.name, log=None)
+            return np.asarray(envi.open_cube(out / "raw.hdr"), np.float64)
+    log(f"loop: attributing the residual ({len(candidates)} candidate effects)")
+    result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
+                       synthetic_noise=noise)
+    out = record / "loop"
+    out.mkdir(exist_ok=True)
+    after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)
+    wl = dict(wavelength_nm=inst.band_center_nm, fwhm_nm=inst.band_fwhm_nm, bbl=rec.bbl)
+    envi.write_cube(out / "raw.hdr", after_counts, description="microscene twin with the fitted effects", **wl)
+    closed = rec.shutter_closed
+    meas_rad, _ = calibrate(measured, closed, inst.gain, rec.bbl, bit_depth=inst.bit_depth)
+    before_rad, _ = calibrate(synthetic, closed, inst.gain, rec.bbl, bit_depth=inst.bit_depth)
+    after_rad, _ = calibrate(after_counts, closed, inst.gain, rec.bbl, bit_depth=inst.bit_depth)
+    envi.write_cube(out / "calibrated.hdr", after_rad, description="calibrated twin with the fitted effects", **wl)
+    open_ = ~closed
+    bbl = rec.bbl
+    err_before = radiance_error(meas_rad, before_rad, open_, bbl)
+    err_after = radiance_error(meas_rad, after_rad, open_, bbl)
+    metrics_before = json.loads((record / "validation" / "metrics.json").read_text())
+    log("loop: re-running the validation metrics on the twin with the fitted effects")
+    quick = rec.cube.shape[1] * rec.lines < 400_000
+    metrics_after, _ = validate_pair(meas_rad[open_], after_rad[open_], np.asarray(inst.band_center_nm), bbl,
+                                     material[open_], dict(enumerate(names)), quick=quick, seed=seed)
+    summary = result.to_dict()
+    loop = {"effects": summary["effects"], "unexplained": summary["unexplained"],
+            "error_before": err_before, "error_after": err_after,
+            "chi2_dof_before": summary["chi2_dof_before"], "chi2_dof_after": summary["chi2_dof_after"],
+            "metrics_before": metrics_before, "metrics_after": metrics_after,
+            "diagnostics": summary["diagnostics"], "wall_s": time.perf_counter() - t0}
+    envi.write_text_atomic(out / "model.toml", model_toml(loop["effects"], record))
+    envi.write_text_atomic(out / "loop.json", json.dumps(loop, indent=1, default=float, allow_nan=False) + "\n")
+    add_report_section(record, loop)
+    return loop
+
+
+def section_html(loop: dict) -> str:
+    """The report's closed-loop section: effects found, unexplained residual, error before and after."""
+    import html
+
+    rows = []
+    for e in loop["effects"]:
+        params = ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}" for k, v in e["params"].items())
+        ci = e.get("ci") or {}
+        ci_txt = ", ".join(f"{k} [{v[0]:.4g}, {v[1]:.4g}]" for k, v in ci.items()
+                           if isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v))
+        dbic = e.get("delta_bic")
+        rows.append(f"<tr><td>{html.escape(e['name'])}</td><td>{html.escape(params)}</td><td>{html.escape(ci_txt)}</td>"
+                    f"<td>{'' if dbic is None else f'{dbic:.1f}'}</td></tr>")
+    un = loop["unexplained"]
+    b, a = loop["error_before"], loop["error_after"]
+    ratio = a["rms"] / b["rms"] if b["rms"] else float("nan")
+    effects = ("<table><tr><th>effect</th><th>parameters</th><th>confidence interval</th><th>ΔBIC</th></tr>"
+               + "".join(rows) + "</table>") if rows else "<p>No effect of the library earns its parameters: nothing added.</p>"
+    return (f"{effects}"
+            f"<p><b>Unexplained residual:</b> {'yes — ' + html.escape(un['description']) if un['flag'] else 'none'}.</p>"
+            f"<table><tr><th></th><th>RMS error [W m⁻² sr⁻¹ µm⁻¹]</th><th>mean bias</th><th>χ²/dof</th></tr>"
+            f"<tr><td>before</td><td>{b['rms']:.4g}</td><td>{b['mean_bias']:.4g}</td><td>{loop['chi2_dof_before']:.3g}</td></tr>"
+            f"<tr><td>after</td><td>{a['rms']:.4g}</td><td>{a['mean_bias']:.4g}</td><td>{loop['chi2_dof_after']:.3g}</td></tr>"
+            f"</table><p>After/before RMS: {ratio:.3f}.</p>")
+
+
+def add_report_section(record: Path, loop: dict) -> Path:
+    from controller.validate import write_report
+    metrics = json.loads((record / "validation" / "metrics.json").read_text())
+    figures = {p.stem: p.read_bytes() for p in sorted((record / "validation").glob("*.png"))}
+    return write_report(record, metrics, figures, sections=[("Closed loop: what the model lacked", section_html(loop))])
+
+
+def main(args) -> int:
+    record = Path(args.record)
+    try:
+        loop = run(record, rerender=args.rerender, seed=args.seed, log=lambda m: print(m, file=sys.stderr, flush=True))
+    except (RecordError, envi.EnviError, FileNotFoundError) as e:
+        print(f"microscene loop: {e}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps({k: loop[k] for k in ("effects", "unexplained", "error_before", "error_after")}))
+    else:
+        names = ", ".join(e["name"] for e in loop["effects"]) or "none"
+        print(f"effects: {names}; RMS {loop['error_before']['rms']:.4g} -> {loop['error_after']['rms']:.4g}",
+              file=sys.stderr)
+        print(record / "loop" / "loop.json")
+    return 0

@@ -1,0 +1,250 @@
+"""``microscene render RECORD [--workers N] [--scheduler tcp://HOST:PORT]``: the record's synthetic twin.
+
+Reads the record (poses from ``profile.prf``, line times and shutter states
+from ``lines.csv``, the atmosphere from ``met.csv``, the instrument, site and
+mount from the manifest), renders chunks of lines with ``sim.render`` on N
+local worker processes (a Dask ``LocalCluster``) or on a Dask distributed
+cluster, and writes, as ENVI:
+
+- ``sim/radiance.hdr/img`` float32 [W m-2 sr-1 um-1], before the sensor's electronics;
+- ``sim/raw.hdr/img`` uint16 counts, the same shape as the measured ``raw``, dark lines included;
+- truth images ``sim/material``, ``object``, ``shadow``, ``sky_view``, ``range_m`` and ``sim/truth.json``.
+
+Each line depends only on the context and its index, so the result is the same
+bit for bit whatever the number of chunks or workers. Memory is bounded by a
+chunk: the outputs are memory-mapped files. Everything is written into
+``sim/.partial`` first and moved into place at the end, so a failed render
+leaves no half twin.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from controller import envi
+from controller.config import config_path, load
+from controller.products import instrument_of, mount_of, require_complete, site_of
+from controller.records import Record, RecordError, read_record
+from sim import atmosphere as atmos
+from sim.pose import Pose
+from sim.render import TRUTH_IMAGES, RenderContext, SceneWorld, counts_lines, render_lines
+from sim.scene.config import SceneConfig
+from sim.sensor import SensorEffects, covariance_from_dark
+
+
+def add_arguments(p) -> None:
+    p.add_argument("record", help="the record folder")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: the CPU count)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="a Dask distributed scheduler to use")
+    p.add_argument("--chunk-lines", type=int, default=None, help="lines per task (default: about 4 tasks per worker)")
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: the collection's)")
+
+
+# --- what the record says -------------------------------------------------------------------------------------
+
+def met_means(rec: Record) -> dict:
+    """Means of the weather log's rows over the collection (METRICWX), ignoring missing values."""
+    out = {}
+    for k in ("outTemp", "outHumidity", "pressure", "radiation"):
+        vals = [r[k] for r in rec.met if r.get(k) is not None]
+        out[k] = float(np.mean(vals)) if vals else None
+    return out
+
+
+def atmosphere_of(rec: Record, site, sun_zenith_deg: float, dayofyear: int) -> atmos.Atmosphere:
+    """The atmosphere of the hour: pressure, temperature, humidity from ``met.csv`` (standard values where the
+    log has none); the aerosol turbidity estimated from the measured global radiation when the sun is high enough."""
+    m = met_means(rec)
+    p = m["pressure"] if m["pressure"] is not None else 1013.25 * (1 - 2.25577e-5 * site.elevation_m) ** 5.25588
+    atm = atmos.Atmosphere(pressure_hpa=p, temperature_c=m["outTemp"] if m["outTemp"] is not None else 15.0,
+                           relative_humidity_pct=m["outHumidity"] if m["outHumidity"] is not None else 50.0)
+    if m["radiation"] is not None and m["radiation"] > 20 and sun_zenith_deg < 80:
+        try:
+            atm = replace(atm, aerosol_turbidity_500nm=atmos.estimate_turbidity_500nm(m["radiation"], atm,
+                                                                                      sun_zenith_deg, dayofyear))
+        except ValueError:
+            pass  # keep the default turbidity: the measurement does not constrain it
+    return atm
+
+
+def utc64(times: list[dt.datetime]) -> np.ndarray:
+    return np.array([np.datetime64(t.astimezone(dt.timezone.utc).replace(tzinfo=None), "us") for t in times])
+
+
+def scene_config(rec: Record) -> SceneConfig:
+    start = rec.manifest.get("start", {})
+    return load(Path(start.get("scene_config") or config_path("scenes", "microscene.toml")), SceneConfig)
+
+
+def build_context(rec: Record, *, seed: int | None = None, world=None, effects: SensorEffects | None = None,
+                  sky_rays: int = 16) -> RenderContext:
+    """The model's render context for a record: its poses, times, shutter, weather; the measured dark lines'
+    bias (start region) and band covariance, as the thesis took them (sec. 2.2.1.1, 3.2.7)."""
+    from sim.sun import solar_position_at_site
+
+    inst, site, mount = instrument_of(rec), site_of(rec), mount_of(rec)
+    poses = tuple(Pose(*map(float, row[1:])) for row in rec.profile)
+    times = utc64(rec.utc)
+    closed = rec.shutter_closed.copy()
+    open_ = np.flatnonzero(~closed)
+    if not len(open_) or not closed.any():
+        raise RecordError(rec.path / "lines.csv", "needs both open-shutter and dark lines to render a twin")
+    mid = rec.utc[int(open_[len(open_) // 2])]
+    sp = solar_position_at_site(mid, site)
+    atm = atmosphere_of(rec, site, float(sp.zenith_deg), mid.timetuple().tm_yday)
+    raw = rec.cube
+    start_dark = np.flatnonzero(closed[: open_[0]])
+    end_dark = open_[-1] + 1 + np.flatnonzero(closed[open_[-1] + 1:])
+    regions = [np.asarray(raw[idx], float) for idx in (start_dark, end_dark) if len(idx) > 1]
+    cov = covariance_from_dark(regions)
+    bias = np.asarray(raw[start_dark], float).mean(axis=(0, 1))
+    if seed is None:
+        seed = int(rec.manifest["start"].get("seed", 0))
+    return RenderContext(instrument=inst, site=site, mount=mount, poses=poses, times_utc=times, shutter_closed=closed,
+                         atmosphere=atm, world=world or SceneWorld(scene_config(rec)), seed=seed,
+                         effects=effects or SensorEffects(noise_source="dark"), sky_rays=sky_rays,
+                         bias_counts=bias, noise_covariance_counts2=cov)
+
+
+# --- running it -----------------------------------------------------------------------------------------------
+
+def _chunks(ctx: RenderContext, workers: int, chunk_lines: int | None) -> list[list[int]]:
+    open_ = np.flatnonzero(~np.asarray(ctx.shutter_closed, bool))
+    n = chunk_lines or max(4, int(np.ceil(len(open_) / (4 * max(workers, 1)))))
+    return [open_[i:i + n].tolist() for i in range(0, len(open_), n)]
+
+
+def _client(workers: int, scheduler: str | None):
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler, timeout="30s"), None
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                           host="127.0.0.1", silence_logs=40)
+    return Client(cluster), cluster
+
+
+def _create(hdr: Path, lines: int, samples: int, bands: int, dtype, **meta) -> np.ndarray:
+    """An ENVI BIL file of the right size, memory-mapped for writing as (lines, samples, bands)."""
+    img = hdr.with_suffix(".img")
+    with open(img, "wb") as f:
+        f.truncate(lines * samples * bands * np.dtype(dtype).itemsize)
+    envi.write_text_atomic(hdr, envi.format_header(envi.header_meta(lines, samples, bands, dtype, **meta)))
+    return envi.open_cube(hdr, mode="r+")
+
+
+def _flush(a) -> None:
+    while a is not None and not isinstance(a, np.memmap):
+        a = a.base
+    if a is not None:
+        a.flush()
+
+
+def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str | None = None,
+              chunk_lines: int | None = None, log=None) -> dict:
+    """Render ``ctx`` into the folder ``out`` (radiance, raw, truth images). Returns timing figures."""
+    log = log or (lambda m: None)
+    inst = ctx.instrument
+    L, S, B = ctx.lines, inst.pixels_per_line, inst.bands
+    out.mkdir(parents=True, exist_ok=True)
+    wl = dict(wavelength_nm=inst.band_center_nm, fwhm_nm=inst.band_fwhm_nm)
+    rad = _create(out / "radiance.hdr", L, S, B, np.float32, description="microscene synthetic radiance", **wl)
+    truth = {k: _create(out / f"{k}.hdr", L, S, 1, dtype, description=f"microscene truth: {k}")
+             for k, (dtype, _) in TRUTH_IMAGES.items()}
+    for k, (dtype, fill) in TRUTH_IMAGES.items():
+        truth[k][:] = fill
+    chunks = _chunks(ctx, workers, chunk_lines)
+    t0 = time.perf_counter()
+
+    def store(idx, part):
+        rad[idx] = part["radiance"]
+        for k in TRUTH_IMAGES:
+            truth[k][idx, :, 0] = part[k]
+
+    done = 0
+    if workers <= 1 and not scheduler:
+        for idx in chunks:
+            store(idx, render_lines(ctx, idx))
+            done += 1
+            log(f"render: {done}/{len(chunks)} chunks")
+    else:
+        from dask.distributed import as_completed
+
+        client, cluster = _client(workers, scheduler)
+        try:
+            shipped = client.scatter(ctx, broadcast=True)
+            futures = {client.submit(render_lines, shipped, idx, pure=False): idx for idx in chunks}
+            for fut in as_completed(futures):
+                store(futures[fut], fut.result())
+                done += 1
+                log(f"render: {done}/{len(chunks)} chunks")
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    t_render = time.perf_counter() - t0
+    raw = _create(out / "raw.hdr", L, S, B, np.uint16, description="microscene synthetic raw counts",
+                  bbl=None, **wl)
+    saturated_lines = []
+    block = 64
+    for lo in range(0, L, block):
+        hi = min(L, lo + block)
+        counts, sat = counts_lines(ctx, rad, lo, hi)
+        raw[lo:hi] = counts
+        saturated_lines += (lo + np.flatnonzero(sat.any(axis=(1, 2)))).tolist()
+    for a in (rad, raw, *truth.values()):
+        _flush(a)
+    return {"render_s": t_render, "counts_s": time.perf_counter() - t0 - t_render, "chunks": len(chunks),
+            "saturated_lines": saturated_lines}
+
+
+def run(record: Path, *, workers: int | None = None, scheduler: str | None = None, chunk_lines: int | None = None,
+        seed: int | None = None, log=None, ctx: RenderContext | None = None, out_name: str = "sim") -> Path:
+    """Render a record's twin into ``RECORD/<out_name>/`` (atomically: a failure leaves no half folder)."""
+    rec = read_record(record)
+    require_complete(rec, "render its twin")
+    ctx = ctx or build_context(rec, seed=seed)
+    if ctx.lines != rec.lines:
+        raise RecordError(rec.path / "profile.prf", f"{ctx.lines} poses for {rec.lines} cube lines")
+    workers = workers or os.cpu_count() or 1
+    final = rec.path / out_name
+    partial = rec.path / f".{out_name}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    figures = render_to(partial, ctx, workers=workers, scheduler=scheduler, chunk_lines=chunk_lines, log=log)
+    names = _names(ctx)
+    envi.write_text_atomic(partial / "truth.json", json.dumps({
+        "materials": dict(enumerate(names["materials"])), "objects": dict(enumerate(names["objects"])),
+        "seed": ctx.seed, "bbl": rec.bbl.astype(int).tolist(), **figures}, indent=1) + "\n")
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(partial, final)
+    return final
+
+
+def _names(ctx: RenderContext) -> dict:
+    from sim.render import _cached
+
+    world = _cached("world", ctx.world, ctx.world.build)
+    scene = getattr(world.tracer, "scene", None)
+    return {"materials": list(world.materials.names),
+            "objects": list(getattr(scene, "object_names", ()))}
+
+
+def main(args) -> int:
+    try:
+        out = run(Path(args.record), workers=args.workers, scheduler=args.scheduler, chunk_lines=args.chunk_lines,
+                  seed=args.seed, log=lambda m: print(m, file=sys.stderr, flush=True))
+    except (RecordError, envi.EnviError) as e:
+        print(f"microscene render: {e}", file=sys.stderr)
+        return 1
+    print(out / "raw.hdr")
+    return 0

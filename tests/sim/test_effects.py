@@ -1,0 +1,191 @@
+"""The effect library's operators and the truth profiles that name them."""
+
+import glob
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from controller.config import ConfigError, load, load_data
+from sim.effects import EFFECTS, Context, apply, apply_all, blur, check_params, heat_kernel, spectral_values
+from sim.truth_profile import TruthProfile
+
+LINES, SAMPLES, BANDS = 40, 30, 6
+
+
+def context(**kw):
+    closed = np.zeros(LINES, bool)
+    closed[:5] = closed[-5:] = True
+    mat = np.zeros((LINES, SAMPLES), int)
+    mat[10:20, 5:15] = 1
+    lobe = np.zeros((LINES, SAMPLES))
+    lobe[20:25, 20:25] = 0.5
+    base = dict(shutter_closed=closed, bias=np.full(BANDS, 100.0), gain=np.linspace(0.1, 0.2, BANDS),
+                wavelength_nm=np.linspace(500, 750, BANDS), line_rate_hz=20.0, material=mat,
+                material_names=("grass", "pine_top"), lobe=lobe, noise_covariance=np.eye(BANDS) * 4.0,
+                linearisation={"sun_azimuth": np.ones((LINES, SAMPLES, BANDS))})
+    base.update(kw)
+    return Context(**base)
+
+
+def counts(ctx, seed=0):
+    rng = np.random.default_rng(seed)
+    c = 100.0 + rng.uniform(50, 400, (LINES, SAMPLES, BANDS))
+    c[ctx.shutter_closed] = 100.0
+    return c
+
+
+@pytest.mark.parametrize("name", sorted(EFFECTS))
+def test_neutral_parameters_change_nothing(name):
+    ctx = context()
+    cube = counts(ctx)
+    params = dict(EFFECTS[name].params)
+    if name == "material_scale":
+        params["material"] = "pine_top"
+    assert np.allclose(apply(name, params, cube, ctx, rng=np.random.default_rng(0)), cube)
+
+
+def test_parameters_are_bounded_and_named():
+    with pytest.raises(ValueError, match="outside"):
+        check_params("psf", {"sigma_px": -1.0})
+    with pytest.raises(ValueError, match="no parameter 'sigma'"):
+        check_params("psf", {"sigma": 1.0})
+    with pytest.raises(ValueError, match="not one of"):
+        check_params("glare", {})
+
+
+def test_stray_light_only_while_the_shutter_is_open():
+    ctx = context()
+    cube = counts(ctx)
+    out = apply("stray_light", {"counts": 7.0, "counts_p1": 1.0}, cube, ctx)
+    d = out - cube
+    assert np.all(d[ctx.shutter_closed] == 0)
+    assert np.allclose(d[~ctx.shutter_closed], 7.0 + np.linspace(-1, 1, BANDS))
+    with pytest.raises(ValueError, match="raw counts"):
+        apply("stray_light", {"counts": 7.0}, cube, ctx, domain="radiance")
+
+
+def test_dark_drift_is_linear_between_the_dark_region_centres():
+    ctx = context()
+    cube = counts(ctx)
+    d = apply("dark_drift", {"start": 1.0, "end": 8.0}, cube, ctx) - cube
+    assert d[2, 0, 0] == pytest.approx(1.0)  # centre of lines 0-4
+    assert d[LINES - 3, 0, 0] == pytest.approx(8.0)  # centre of the last 5 lines
+    assert np.allclose(np.diff(d[:, 0, 0]), 7.0 / (LINES - 5))
+
+
+def test_gain_multiplies_the_signal_above_bias():
+    ctx = context()
+    cube = counts(ctx)
+    out = apply("gain", {"error": 0.1}, cube, ctx)
+    assert np.allclose(out - 100.0, 1.1 * (cube - 100.0))
+    assert np.allclose(out[ctx.shutter_closed], 100.0)
+
+
+def test_blur_is_a_gaussian_of_the_declared_variance():
+    k = heat_kernel(1.3)
+    x = np.arange(len(k)) - len(k) // 2
+    assert k.sum() == pytest.approx(1.0)
+    assert (k * x * x).sum() == pytest.approx(1.69, rel=1e-3)  # truncated at 4 sigma + 1
+    img = ndimage.gaussian_filter(np.random.default_rng(1).normal(size=(60, 60, 1)), (2, 2, 0))
+    # A wide discrete Gaussian approaches the sampled one of scipy.ndimage
+    ref = ndimage.gaussian_filter(img, (3.0, 3.0, 0), mode="reflect", truncate=6)
+    assert np.abs(blur(img, 3.0) - ref).max() < 0.01 * np.abs(ref).max()
+    assert blur(np.ones((10, 10, 2)), 2.0) == pytest.approx(np.ones((10, 10, 2)))
+
+
+def test_psf_and_defocus_leave_the_dark_lines_and_defocus_the_far_field_alone():
+    ctx = context()
+    cube = counts(ctx)
+    psf = apply("psf", {"sigma_px": 1.5}, cube, ctx)
+    assert np.array_equal(psf[ctx.shutter_closed], cube[ctx.shutter_closed])
+    assert psf[~ctx.shutter_closed].std() < cube[~ctx.shutter_closed].std()
+    dfc = apply("defocus", {"sigma_px": 1.5, "onset": 0.5}, cube, ctx)
+    assert np.allclose(dfc[:, :10], cube[:, :10])  # far field (first samples) sharp
+    # the last sample has the full sigma (composed in steps, each kernel truncated)
+    assert np.abs(dfc[:, -1] - psf[:, -1]).max() < 1e-3 * np.abs(psf[:, -1] - cube[:, -1]).max()
+
+
+def test_band_shift_is_exact_for_a_spectrum_linear_in_wavelength():
+    ctx = context()
+    wl = ctx.wavelength_nm
+    rad = np.broadcast_to(2.0 + 0.01 * wl, (LINES, SAMPLES, BANDS)).copy()
+    out = apply("band_shift", {"d_lambda_nm": 3.0}, rad, ctx, domain="radiance")
+    assert np.allclose(out[~ctx.shutter_closed], 2.0 + 0.01 * (wl + 3.0))
+
+
+def test_pose_lag_shifts_along_lines():
+    ctx = context()
+    cube = counts(ctx)
+    out = apply("pose_lag", {"dt_s": 0.1}, cube, ctx)  # two lines at 20 Hz
+    o = ctx.open_lines
+    assert np.allclose(out[o][:-2], cube[o][2:])
+    ramp = np.broadcast_to((np.arange(LINES) * 3.0)[:, None, None], cube.shape) + 100.0
+    half = apply("pose_lag", {"dt_s": 0.025}, ramp, ctx)
+    assert np.allclose(half[o][:-1], ramp[o][:-1] + 1.5)
+
+
+def test_material_specular_missing_object_and_sun_azimuth():
+    ctx = context()
+    cube = counts(ctx)
+    out = apply("material_scale", {"material": "pine_top", "factor": 1.2}, cube, ctx)
+    m = ctx.material == 1
+    assert np.allclose(out[m] - 100, 1.2 * (cube[m] - 100))
+    assert np.allclose(out[~m], cube[~m])
+    spec = apply("specular", {"amplitude": 10.0}, cube, ctx) - cube
+    assert np.allclose(spec, ctx.lobe[:, :, None] * 10.0 / ctx.gain)
+    obj = apply("missing_object", {"line_frac": 0.5, "sample_frac": 0.5, "radius_px": 4.0, "radiance": 20.0},
+                cube, ctx)
+    covered = np.isclose(obj, 100 + 20.0 / ctx.gain).all(axis=2)
+    assert abs(covered.sum() - np.pi * 3.5 ** 2) < 12
+    sun = apply("sun_azimuth", {"d_phi_deg": 2.0}, cube, ctx) - cube
+    assert np.allclose(sun[~ctx.shutter_closed], 2.0)
+    with pytest.raises(ValueError, match="re-render"):
+        apply("sun_azimuth", {"d_phi_deg": 2.0}, cube, context(linearisation={}))
+
+
+def test_noise_adds_the_missing_variance():
+    ctx = context()
+    cube = np.full((LINES, SAMPLES, BANDS), 100.0)
+    out = apply("noise", {"scale": 2.0}, cube, ctx, rng=np.random.default_rng(3))
+    assert (out - cube).var() == pytest.approx(3 * 4.0, rel=0.05)
+
+
+def test_apply_all_orders_optics_before_electronics():
+    ctx = context()
+    cube = counts(ctx)
+    effects = [("stray_light", {"counts": 5.0}), ("psf", {"sigma_px": 1.0})]
+    expect = apply("stray_light", {"counts": 5.0}, apply("psf", {"sigma_px": 1.0}, cube, ctx), ctx)
+    assert np.allclose(apply_all(effects, cube, ctx), expect)
+
+
+def test_spectral_values_are_legendre_over_the_band_range():
+    v = spectral_values({"c": 1.0, "c_p1": 2.0, "c_p2": 3.0}, "c", [400.0, 500.0, 600.0])
+    assert np.allclose(v, [1 - 2 + 3, 1 - 1.5, 1 + 2 + 3])
+
+
+@pytest.mark.parametrize("path", sorted(glob.glob("configs/truth/*.toml")))
+def test_every_truth_profile_loads(path):
+    profile = load(path, TruthProfile)
+    for name, params in profile.effect_pairs():
+        check_params(name, params)
+
+
+def test_thesis_profile_holds_what_the_thesis_found():
+    profile = load("configs/truth/thesis.toml", TruthProfile)
+    byname = {e.name: e for e in profile.effects}
+    assert byname["stray_light"].params["counts"] == pytest.approx(7.0)
+    assert byname["material_scale"].material == "pine_top"
+    assert {"defocus", "missing_object"} <= set(byname)
+    assert {e.object for e in profile.effects if e.name == "missing_object"} == {"flags", "rock"}
+    singles = {p.split("only_")[1][:-5] for p in glob.glob("configs/truth/only_*.toml")}
+    assert singles == set(EFFECTS)
+
+
+def test_bad_truth_profile_names_the_key():
+    with pytest.raises(ConfigError, match=r"effects\[0\].params: .*psf.sigma_px"):
+        load_data({"name": "x", "effects": [{"name": "psf", "params": {"sigma_px": 99.0}}]}, TruthProfile)
+    with pytest.raises(ConfigError, match=r"effects\[0\].name"):
+        load_data({"name": "x", "effects": [{"name": "glare"}]}, TruthProfile)
+    with pytest.raises(ConfigError, match=r"effects\[0\].material"):
+        load_data({"name": "x", "effects": [{"name": "material_scale", "params": {"factor": 1.1}}]}, TruthProfile)

@@ -1,0 +1,264 @@
+"""Injection-recovery of the closed loop's attribution on small synthetic collections.
+
+Each test builds a structured scene (materials with their own spectra, a
+texture, dark lines at both ends, board-correlated noise from
+``sim.sensor.correlated_noise``), renders a model twin with its own noise
+realisation, injects effects into the "measured" cube with the effect
+library's own operators, and checks what ``attribute`` finds.
+"""
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from sim.effects import Context, apply_all
+from sim.sensor import correlated_noise
+from validation.attribution import attribute, coregister
+
+MATERIALS = ("grass", "soil", "pine_top", "roof")
+LINES, SAMPLES, BANDS, DARK = 96, 48, 16, 8
+
+
+@lru_cache(maxsize=None)
+def scene():
+    rng = np.random.default_rng(1000)
+    wl = np.linspace(450.0, 900.0, BANDS)
+    closed = np.zeros(LINES, bool)
+    closed[:DARK] = closed[-DARK:] = True
+    yy, xx = np.mgrid[0:LINES, 0:SAMPLES]
+    mat = np.zeros((LINES, SAMPLES), int)
+    mat[:, 34:] = 1
+    for cy, cx, r in ((24, 10, 6), (45, 24, 5), (64, 12, 6), (78, 28, 4)):
+        mat[(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = 2
+    mat[50:62, 36:45] = 3
+    mat[closed] = -1
+    veg = 8 + 45 / (1 + np.exp(-(wl - 710) / 15))
+    spectra = np.stack([veg, 15 + 0.03 * (wl - 450), 0.6 * veg + 3, 30 + 0 * wl])  # W m-2 sr-1 um-1
+    tex = ndimage.gaussian_filter(rng.standard_normal((LINES, SAMPLES)), 1.5)
+    texture = 1 + 0.25 * tex / tex.std()
+    radiance = spectra[np.clip(mat, 0, None)] * texture[:, :, None]
+    gain = np.linspace(0.1, 0.2, BANDS)
+    bias = np.linspace(180, 190, BANDS)
+    sigma = 2.5 * np.ones(BANDS)
+    board = np.arange(BANDS) % 2
+    corr = np.where(board[:, None] == board[None, :], 0.5, 0.15)
+    np.fill_diagonal(corr, 1.0)
+    cov = corr * np.outer(sigma, sigma)
+    lobe = np.exp(-((yy - 56) ** 2 + (xx - 40) ** 2) / (2 * 3.0 ** 2))
+    lobe[closed] = 0
+    ctx = Context(shutter_closed=closed, bias=bias, gain=gain, wavelength_nm=wl, line_rate_hz=20.0,
+                  material=mat, material_names=MATERIALS, lobe=lobe, noise_covariance=cov)
+    clean = radiance / gain + bias
+    clean[closed] = bias
+    return ctx, clean, cov
+
+
+def collection(seed, effects=(), noise_scale=1.0, measured_clean=None):
+    """(measured, synthetic, synthetic noise) counts: the twin and a truth with ``effects``, own noise each."""
+    ctx, clean, cov = scene()
+    rng = np.random.default_rng(seed)
+    noise_s = correlated_noise(clean.shape, cov, rng)
+    synthetic = np.rint(clean + noise_s)
+    truth = measured_clean if measured_clean is not None else apply_all(effects, clean, ctx)
+    measured = np.rint(truth + correlated_noise(clean.shape, cov * noise_scale ** 2, rng))
+    return measured, synthetic, noise_s
+
+
+def draw(name, rng):
+    """Random parameters of an effect, large enough to matter, inside its bounds."""
+    u = rng.uniform
+    sign = rng.choice([-1.0, 1.0])
+    return {
+        "stray_light": {"counts": u(3, 12)},
+        "dark_drift": {"start": u(-2, 2), "end": u(4, 10)},
+        "gain": {"error": sign * u(0.03, 0.08)},
+        "psf": {"sigma_px": u(0.5, 1.2)},
+        "defocus": {"sigma_px": u(1.0, 2.0), "onset": u(0.4, 0.7)},
+        "band_shift": {"d_lambda_nm": sign * u(1.5, 3.0)},
+        "pose_lag": {"dt_s": sign * u(0.5, 2.0) / 20.0},
+        "material_scale": {"material": str(rng.choice(MATERIALS)), "factor": u(1.1, 1.25)},
+        "specular": {"amplitude": u(10, 30)},
+        "missing_object": {"line_frac": u(0.2, 0.8), "sample_frac": u(0.15, 0.85), "radius_px": u(3, 5),
+                           "radiance": u(50, 90)},
+    }[name]
+
+
+def names(result):
+    return sorted(e["name"] for e in result.effects)
+
+
+def within_floor(result, factor=1.2):
+    d = result.diagnostics
+    return d["rms_counts_after"]["rms"] <= factor * d["noise_floor_counts"]
+
+
+MAIN = {"stray_light": ["counts"], "dark_drift": ["start", "end"], "gain": ["error"], "psf": ["sigma_px"],
+        "defocus": ["sigma_px"], "band_shift": ["d_lambda_nm"], "pose_lag": ["dt_s"],
+        "material_scale": ["factor"], "specular": ["amplitude"]}
+
+
+@pytest.mark.parametrize("name", sorted(MAIN) + ["missing_object"])
+def test_injected_effect_is_found_with_its_parameters(name):
+    ctx, _, _ = scene()
+    rng = np.random.default_rng(sum(map(ord, name)))
+    params = draw(name, rng)
+    measured, synthetic, noise = collection(7, [(name, params)])
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    assert names(result) == [name], result.diagnostics["candidates"][:5]
+    (found,) = result.effects
+    if name == "missing_object":
+        lines = ctx.open_lines
+        line = lines.start + params["line_frac"] * (lines.stop - lines.start - 1)
+        sample = params["sample_frac"] * (SAMPLES - 1)
+        assert found["ci"]["line"][0] <= line <= found["ci"]["line"][1]
+        assert found["ci"]["sample"][0] <= sample <= found["ci"]["sample"][1]
+        assert found["params"]["radius_px"] == pytest.approx(params["radius_px"], abs=0.5)
+        assert found["kind"] == "occluding"
+    else:
+        for key in MAIN[name]:
+            lo, hi = found["ci"][key]
+            assert lo <= params[key] <= hi, (key, params[key], found["params"][key], found["ci"][key])
+        if name == "material_scale":
+            assert found["params"]["material"] == params["material"]
+    assert found["delta_bic"] > 10
+    assert within_floor(result)
+    assert not result.unexplained["flag"], result.unexplained["description"]
+
+
+def test_noise_scale_is_found_on_the_dark_lines():
+    ctx, _, _ = scene()
+    measured, synthetic, noise = collection(3, noise_scale=1.6)
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    assert names(result) == ["noise"]
+    lo, hi = result.effects[0]["ci"]["scale"]
+    assert lo <= 1.6 <= hi
+    assert within_floor(result)  # the floor is the measured noise's, so the model's error stays at it
+
+
+def test_sun_azimuth_found_through_the_rerender_hook():
+    ctx, clean, cov = scene()
+    rng = np.random.default_rng(0)
+    facet = rng.uniform(0, 2 * np.pi, (LINES // 8 + 1, SAMPLES // 8 + 1))
+    facet = np.kron(facet, np.ones((8, 8)))[:LINES, :SAMPLES]  # facet azimuths, 8 x 8 px each
+    signal = clean - ctx.bias
+
+    def render(d_phi_deg):
+        shade = 0.6 + 0.4 * np.cos(facet - np.radians(40.0 + d_phi_deg))
+        out = ctx.bias + signal * shade[:, :, None]
+        out[ctx.shutter_closed] = ctx.bias
+        return out
+
+    noise_s = correlated_noise(clean.shape, cov, rng)
+    measured = np.rint(render(3.0) + correlated_noise(clean.shape, cov, rng))
+    synthetic = render(0.0) + noise_s
+
+    def rerender(name, params):
+        assert name == "sun_azimuth"
+        return render(params["d_phi_deg"]) + noise_s
+
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise_s, rerender=rerender)
+    assert names(result) == ["sun_azimuth"]
+    lo, hi = result.effects[0]["ci"]["d_phi_deg"]
+    assert lo - 0.1 <= 3.0 <= hi + 0.1  # the linearisation's own error is reported, and small
+    assert result.diagnostics["linearisation_check"]["sun_azimuth"]["relative_error"] < 0.05
+    assert within_floor(result)
+
+
+@pytest.mark.parametrize("exact", [True, False], ids=["with_synthetic_noise", "without"])
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_clean_truth_selects_nothing(seed, exact):
+    ctx, _, _ = scene()
+    measured, synthetic, noise = collection(seed)
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise if exact else None)
+    assert result.effects == []
+    assert abs(result.chi2_dof_after - 1.0) < 0.03
+    assert not result.unexplained["flag"]
+    assert result.chi2_dof_after == result.chi2_dof_before
+
+
+@pytest.mark.parametrize("exact", [True, False], ids=["with_synthetic_noise", "without"])
+def test_clean_truth_every_candidate_fitted_and_rejected(exact):
+    ctx, _, _ = scene()
+    measured, synthetic, noise = collection(14)
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise if exact else None, stop_at_noise=False)
+    assert result.effects == []
+    table = result.diagnostics["candidates"]
+    assert {row["candidate"].split("[")[0] for row in table} >= set(MAIN)
+    assert all(row["delta_bic"] <= 10 or row["cv_gain"] <= 0 for row in table)
+
+
+def test_stray_light_is_not_mistaken_for_gain_the_dark_lines_decide():
+    ctx, _, _ = scene()
+    measured, synthetic, noise = collection(21, [("stray_light", {"counts": 6.0})])
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    assert names(result) == ["stray_light"]
+    after = result.diagnostics["before"]
+    assert np.allclose(after["mean_residual_open_counts"], 6.0, atol=0.5)
+    assert np.allclose(after["mean_residual_closed_counts"], 0.0, atol=0.5)
+    # The same offset in the dark lines too is the bias, not stray light.
+    _, clean, _ = scene()
+    measured, synthetic, noise = collection(21, measured_clean=clean + 6.0)
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    assert names(result) == ["dark_drift"]
+    assert result.effects[0]["params"]["start"] == pytest.approx(6.0, abs=0.3)
+    assert result.effects[0]["params"]["end"] == pytest.approx(6.0, abs=0.3)
+
+
+def test_stray_light_and_blur_found_without_the_synthetic_noise():
+    ctx, _, _ = scene()
+    truth = [("stray_light", {"counts": 7.0}), ("psf", {"sigma_px": 0.9})]
+    measured, synthetic, _ = collection(31, truth)
+    result = attribute(measured, synthetic, ctx)
+    assert names(result) == ["psf", "stray_light"]
+    found = {e["name"]: e for e in result.effects}
+    assert found["stray_light"]["params"]["counts"] == pytest.approx(7.0, abs=0.3)
+    assert found["psf"]["params"]["sigma_px"] == pytest.approx(0.9, abs=0.05)
+    assert within_floor(result)
+
+
+def test_two_effects_at_once_are_both_found():
+    ctx, _, _ = scene()
+    truth = [("stray_light", {"counts": 5.0}), ("gain", {"error": 0.05})]
+    measured, synthetic, noise = collection(41, truth)
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    assert names(result) == ["gain", "stray_light"]
+    for e in result.effects:
+        key, value = {"gain": ("error", 0.05), "stray_light": ("counts", 5.0)}[e["name"]]
+        assert e["ci"][key][0] <= value <= e["ci"][key][1]
+    assert within_floor(result)
+
+
+def test_effect_outside_the_library_is_reported_unexplained():
+    ctx, clean, _ = scene()
+    ripple = 3.0 * np.sin(2 * np.pi * np.arange(BANDS) / 4)  # a band-to-band pattern, open lines only
+    truth = clean.copy()
+    truth[~ctx.shutter_closed] += ripple
+    measured, synthetic, noise = collection(51, measured_clean=truth)
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    assert result.effects == []
+    assert result.unexplained["flag"]
+    text = result.unexplained["description"]
+    assert "band to band" in text and "open lines" in text
+    assert np.allclose(result.unexplained["mean_spectrum_counts"], ripple, atol=0.5)
+
+
+def test_coregistration_reports_the_shift():
+    ctx, clean, _ = scene()
+    a = clean[ctx.open_lines]
+    b = np.roll(a, (2, -1), axis=(0, 1))  # b(i) = a(i - 2): a(i) = b(i + 2)
+    shift = coregister(a, b)
+    assert shift["line_shift_px"] == pytest.approx(2.0, abs=0.1)
+    assert shift["sample_shift_px"] == pytest.approx(-1.0, abs=0.1)
+
+
+def test_result_is_json_able():
+    import json
+
+    ctx, _, _ = scene()
+    measured, synthetic, noise = collection(61, [("stray_light", {"counts": 7.0})])
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    text = json.dumps(result.to_dict())
+    assert "stray_light" in text
+    assert result.model_counts_after.shape == measured.shape
