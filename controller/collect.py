@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller import clock
 from controller import records
 from controller.collection_config import CollectionConfig
 from controller.config import config_path, file_hash, load
@@ -88,8 +89,10 @@ class Tracked:
 
 class Controller:
     def __init__(self, devices: Devices, *, config: CollectionConfig, config_file: Path, instrument: Instrument,
-                 site: Site, out_root: Path, socket_path: Path | None, quick: bool):
+                 site: Site, out_root: Path, socket_path: Path | None, quick: bool, seed: int = 0,
+                 truth: str | None = None):
         self.devices = Devices(*(Tracked(d) for d in devices.all()))
+        self.seed, self.truth = seed, truth
         self.config, self.config_file, self.instrument, self.site = config, config_file, instrument, site
         self.out_root, self.socket_path, self.quick = Path(out_root), socket_path, quick
         self.site_dir = self.out_root / site.name
@@ -119,7 +122,7 @@ class Controller:
     def event(self, kind: str, **data) -> None:
         """Journal an event: the open record's events.jsonl, the station journal, the operator's log."""
         self._event_seq += 1
-        rec = {"seq": self._event_seq, "time": records.utc_iso(dt.datetime.now(dt.timezone.utc)), "kind": kind, **data}
+        rec = {"seq": self._event_seq, "time": records.utc_iso(clock.utcnow()), "kind": kind, **data}
         self.events.append(rec)
         if self.record is not None and not self.record.closed:
             self.record.event(kind, **data)
@@ -171,13 +174,12 @@ class Controller:
     # -- one collection -----------------------------------------------------------------------
     def start_doc(self) -> dict:
         ins = self.instrument
-        return {"plan": "collection", "site": self.site.name, "quick": self.quick,
+        return {"plan": "collection", "site": dataclasses.asdict(self.site), "quick": self.quick,
+                "clock": clock.describe(), "seed": self.seed, "truth": self.truth,
                 "config_hashes": {"collection": file_hash(self.config_file)},
-                "instrument": {"name": ins.name, "pixels_per_line": ins.pixels_per_line,
-                               "lines_per_scan": ins.lines_per_scan, "line_rate_hz": ins.line_rate_hz,
-                               "sweep_deg": ins.sweep_deg, "scan_angle_start_deg": ins.scan_angle_start_deg,
-                               "dark_lines_start": ins.dark_lines_start, "dark_lines_end": ins.dark_lines_end,
-                               "integration_ms": ins.integration_ms,
+                # The whole instrument as configured for this run (quick sizes included), so every derived
+                # product is rebuilt from the record alone; two derived figures for a reader.
+                "instrument": {**dataclasses.asdict(ins), "ifov_deg": ins.ifov_deg,
                                "angular_velocity_deg_s": ins.angular_velocity_deg_s},
                 "mount": dataclasses.asdict(self.mount),
                 "start_angle_deg": self.config.start_angle(self.quick),
@@ -194,7 +196,7 @@ class Controller:
             self.event("refused", reason=str(e))
             self.last_outcome = {"exit_status": "refused", "reason": str(e), "record": None}
             return None, Outcome("abort", f"refused: {e}")
-        now = dt.datetime.now(dt.timezone.utc)
+        now = clock.utcnow()
         ins = self.instrument
         folder = records.record_folder(self.out_root, self.site.name, now)
         self.record = records.RecordWriter(folder, samples=ins.pixels_per_line, bands=ins.bands,
@@ -298,13 +300,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"control socket for the TUI (default {default_socket_path()})")
     p.add_argument("--fault", action="append", default=[], metavar="DEVICE:KIND[=P]",
                    help="with --emulated: a fault the emulators play from the start (repeatable)")
+    p.add_argument("--emulated-time", default=None, metavar="ISO|now",
+                   help="with --emulated: the emulated world's clock at start (default: the thesis's "
+                        "2003-08-28T10:00-04:00, so the emulated sun is up; 'now' for the host's UTC)")
 
 
-def scene_source_factory(truth: Path | None):
-    if truth is None:
+def emulated_start(args) -> dt.datetime | None:
+    """When the emulated world's clock starts (None: the host's UTC)."""
+    from controller.truth import DEFAULT_EMULATED_TIME
+
+    text = getattr(args, "emulated_time", None)
+    if text == "now":
         return None
-    raise NotImplementedError(f"--truth {truth}: the truth-world scene source for the emulated spectrometer "
-                              "is not built yet")
+    if text is None:
+        return DEFAULT_EMULATED_TIME
+    try:
+        t = dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        raise ValueError(f"--emulated-time {text!r}: not an ISO 8601 time") from None
+    if t.tzinfo is None:
+        raise ValueError(f"--emulated-time {text!r}: give a time zone (e.g. 2003-08-28T10:00-04:00)")
+    return t
 
 
 def fair_weather(cfgs):
@@ -352,7 +368,21 @@ def station(args):
                                   "use --emulated")
     from drivers.emulators.launcher import start_all
 
-    emus = start_all(cfgs, seed=args.seed, scene_source_factory=scene_source_factory(args.truth), faults=args.fault)
+    # One clock for the emulated world: the controller's stamps, the weather and the truth world's sun.
+    start = emulated_start(args)
+    offset = clock.set_emulated(start)
+    w = cfgs.weather
+    cfgs = dataclasses.replace(cfgs, weather=dataclasses.replace(
+        w, emulator=dataclasses.replace(w.emulator, clock_offset_s=offset)))
+    factory = None
+    if args.truth is not None:
+        from controller.truth import truth_source_factory
+
+        coll = load(args.config, CollectionConfig)
+        inst = coll.instrument(load(config_path("sensors", "misi.toml"), Instrument), args.quick)
+        factory = truth_source_factory(args.truth, instrument=inst, collection=coll, quick=args.quick,
+                                       device_configs=cfgs, when=clock.utcnow(), seed=args.seed)
+    emus = start_all(cfgs, seed=args.seed, scene_source_factory=factory, faults=args.fault)
     try:
         yield build_devices(cfgs, emus.addresses), emus
     finally:
@@ -364,7 +394,8 @@ def make_controller(args, devices: Devices) -> Controller:
     base = load(config_path("sensors", "misi.toml"), Instrument)
     site = load(config_path("site", "microscene.toml"), Site)
     return Controller(devices, config=cfg, config_file=args.config, instrument=cfg.instrument(base, args.quick),
-                      site=site, out_root=args.out, socket_path=args.socket or default_socket_path(), quick=args.quick)
+                      site=site, out_root=args.out, socket_path=args.socket or default_socket_path(), quick=args.quick,
+                      seed=getattr(args, "seed", 0), truth=None if getattr(args, "truth", None) is None else str(args.truth))
 
 
 def install_abort_signals(engine: RunEngine, stop: asyncio.Event | None = None) -> None:
@@ -393,7 +424,7 @@ def main(args) -> int:
                     await ctl.stop()
 
             folder, outcome = asyncio.run(run())
-    except (NotImplementedError, RuntimeError, OSError, DeviceError) as e:
+    except (NotImplementedError, RuntimeError, OSError, DeviceError, ValueError) as e:
         print(f"microscene collect: {e}", file=sys.stderr)
         return 2
     if folder is None:

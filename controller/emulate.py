@@ -22,6 +22,9 @@ def add_arguments(p) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="DEV:KIND[=P]",
                    help="a fault active from the start, e.g. turntable:stall, weather:exception=2, spectrometer:frame_drop=5")
     p.add_argument("--truth", type=Path, default=None, help="truth profile TOML (configs/truth/*.toml)")
+    p.add_argument("--full", action="store_true", help="with --truth: the full MISI panorama (default: the quick sizes)")
+    p.add_argument("--emulated-time", default=None, metavar="ISO|now",
+                   help="the emulated world's clock at start (default: 2003-08-28T10:00-04:00)")
 
 
 def device_configs():
@@ -30,17 +33,33 @@ def device_configs():
     return load_configs(load, config_path("devices"))
 
 
-def scene_source_factory(truth: Path | None, seed: int):
-    """The spectrometer's scene source: the truth world for a profile, else the emulator's pattern."""
-    if truth is None:
-        return None
-    from controller.truth import truth_source_factory
+def emulated_world(args):
+    """Device configs on the emulated world's clock, and the spectrometer's scene source (None: its pattern)."""
+    import dataclasses
 
-    return truth_source_factory(truth, seed=seed)
+    from controller import clock
+    from controller.collect import emulated_start
+
+    cfgs = device_configs()
+    offset = clock.set_emulated(emulated_start(args))
+    w = cfgs.weather
+    cfgs = dataclasses.replace(cfgs, weather=dataclasses.replace(w, emulator=dataclasses.replace(
+        w.emulator, clock_offset_s=offset)))
+    if args.truth is None:
+        return cfgs, None
+    from controller.collection_config import CollectionConfig
+    from controller.truth import truth_source_factory
+    from sim.instrument import Instrument
+
+    coll = load(config_path("collection", "hourly.toml"), CollectionConfig)
+    inst = coll.instrument(load(config_path("sensors", "misi.toml"), Instrument), not args.full)
+    return cfgs, truth_source_factory(args.truth, instrument=inst, collection=coll, quick=not args.full,
+                                      device_configs=cfgs, when=clock.utcnow(), seed=args.seed)
 
 
 def main(args) -> int:
     from drivers.emulators.launcher import serve
 
-    return serve(args.device, device_configs(), json_out=args.json, seed=args.seed, faults=args.fault,
-                 scene_source_factory=scene_source_factory(args.truth, args.seed))
+    cfgs, factory = emulated_world(args)
+    return serve(args.device, cfgs, json_out=args.json, seed=args.seed, faults=args.fault,
+                 scene_source_factory=factory)

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller import clock
 from controller.collection_config import CollectionConfig
 from controller.engine import Plan, call, checkpoint, spawn
 from controller.records import RecordWriter
@@ -76,7 +77,7 @@ class RunClock:
 
     def __init__(self):
         m0 = time.monotonic()
-        self.utc0 = dt.datetime.now(dt.timezone.utc)
+        self.utc0 = clock.utcnow()
         self.mono0 = (m0 + time.monotonic()) / 2
 
     def utc(self, mono: float) -> dt.datetime:
@@ -357,7 +358,7 @@ async def start_flight(ctx: CollectionContext) -> None:
 async def open_and_scan(ctx: CollectionContext) -> None:
     acq = ctx.acquisition
     await ctx.devices.shutter.open(timeout=ctx.timeout)
-    ctx.record.append_met(snapshot_row(ctx.weather.latest or {}, dt.datetime.now(dt.timezone.utc)))
+    ctx.record.append_met(snapshot_row(ctx.weather.latest or {}, clock.utcnow()))
     n = ctx.instrument.lines_per_scan
     await acq.wait_until(lambda: acq.open_lines >= n)
 
@@ -368,7 +369,7 @@ async def shut_and_dark(ctx: CollectionContext, task: asyncio.Task) -> None:
     acq.dark_end_target = ctx.instrument.dark_lines_end
     await task
     await ctx.devices.turntable.stop(timeout=ctx.timeout)
-    ctx.record.append_met(snapshot_row(ctx.weather.latest or {}, dt.datetime.now(dt.timezone.utc)))
+    ctx.record.append_met(snapshot_row(ctx.weather.latest or {}, clock.utcnow()))
 
 
 async def park(ctx: CollectionContext) -> None:

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller import clock
 from controller import envi
 from sim.pose import Pose
 
@@ -90,7 +91,7 @@ class RecordWriter:
         self.lines = 0
         self.t0: dt.datetime | None = None
         self.closed = False
-        self.start_doc = {"uid": str(uuid.uuid4()), "time": utc_iso(dt.datetime.now(dt.timezone.utc)),
+        self.start_doc = {"uid": str(uuid.uuid4()), "time": utc_iso(clock.utcnow()),
                           "samples": self.samples, "bands": self.bands, **(start_doc or {})}
         self.manifest = {"start": self.start_doc}
         self._write_manifest()
@@ -155,7 +156,7 @@ class RecordWriter:
 
     def event(self, kind: str, **data) -> None:
         """Journal one event (appended and fsynced)."""
-        rec = {"time": utc_iso(dt.datetime.now(dt.timezone.utc)), "kind": kind, **data}
+        rec = {"time": utc_iso(clock.utcnow()), "kind": kind, **data}
         self._events.write(json.dumps(rec, default=str) + "\n")
         _fsync_append(self._events)
 
@@ -176,7 +177,7 @@ class RecordWriter:
         self._write_header(self.lines)
         self.event("close", exit_status=exit_status, reason=reason)
         self._events.close()
-        self.manifest["stop"] = {"time": utc_iso(dt.datetime.now(dt.timezone.utc)), "exit_status": exit_status,
+        self.manifest["stop"] = {"time": utc_iso(clock.utcnow()), "exit_status": exit_status,
                                  "reason": reason, "num_lines": self.lines, **extra}
         self._write_manifest()
         self.closed = True
@@ -427,7 +428,7 @@ def mark_incomplete(folder: Path | str, reason: str) -> bool:
     m = read_manifest(folder)
     if m.get("stop") is not None:
         return False
-    m["stop"] = {"time": utc_iso(dt.datetime.now(dt.timezone.utc)), "exit_status": "fail", "reason": reason,
+    m["stop"] = {"time": utc_iso(clock.utcnow()), "exit_status": "fail", "reason": reason,
                  "incomplete": True}
     envi.write_text_atomic(folder / "manifest.json", json.dumps(m, indent=2, default=str) + "\n")
     return True

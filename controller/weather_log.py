@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from controller import clock
 from controller.records import MET_FIELDS, METRICWX
 from drivers.base import DeviceError, WeatherStation
 
@@ -88,7 +89,7 @@ class WeatherService:
     def __init__(self, station: WeatherStation, *, poll_s: float, stale_s: float, interval_s: float,
                  met_file: DayMetFile | None, timeout_s: float = 2.0,
                  on_event: Callable[..., None] | None = None, mono: Callable[[], float] = time.monotonic,
-                 utcnow: Callable[[], dt.datetime] = lambda: dt.datetime.now(dt.timezone.utc)):
+                 utcnow: Callable[[], dt.datetime] = lambda: clock.utcnow()):
         self.station, self.poll_s, self.stale_s, self.interval_s = station, poll_s, stale_s, interval_s
         self.met_file, self.timeout_s = met_file, timeout_s
         self._on_event = on_event or (lambda kind, **data: None)
@@ -110,7 +111,8 @@ class WeatherService:
     async def read_now(self) -> dict:
         """One reading (raises the station's DeviceError); updates listeners and the interval."""
         async with self._lock:
-            obs = await self.station.read(timeout=self.timeout_s)
+            # Shielded: a caller cancelled mid-read (a suspender tripping) must not cut a Modbus transaction.
+            obs = await asyncio.shield(self.station.read(timeout=self.timeout_s))
         self.latest, self.last_ok_mono, self.last_error = dict(obs), self._mono(), None
         self._interval.append(self.latest)
         if self.stale:

@@ -177,6 +177,8 @@ class WeatherEmulatorConfig:
     rain_events_per_day: float = field(default=1.0, metadata={"min": 0.0})
     #: Time acceleration of the weather (1 = real time).
     time_scale: float = field(default=1.0, metadata={"min": 0.0})
+    #: The emulated world's clock: seconds added to the host's UTC (an emulated collection's time).
+    clock_offset_s: float = field(default=0.0, metadata={"units": "s"})
 
 
 @dataclass(frozen=True)

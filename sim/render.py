@@ -20,6 +20,36 @@ factor, the anisotropic sky weight and the background radiance from
 path transmission and radiance over the hit's range (``sim.atmosphere``).
 Spectra live on ``sim.radiometry.MODEL_WAVELENGTH_NM`` and are band-integrated
 with the instrument's Gaussian responses or tabulated curves (``sim.radiometry.band_matrix``).
+
+The equation is evaluated in band space, which is what makes a panorama cheap
+(70 bands instead of 150 wavelengths per ray, and no exp/pow per ray). It is
+linear in the reflectance, so per line the light is band-integrated once with
+every reflectance curve (sun, sky, and each background material's reflected
+global irradiance, ``_line_tables``); a textured hit's family curve, mean + z
+std, is the mean's products plus z times the std's, exactly, except where the
+curve clips at [0, 1] (those few rays are integrated from their spectra). Per
+ray only scalars (visibility x cos, sky weight, 1 - F, Ward lobes, range,
+scattering angle) meet those tables, in one numba pass that sums the
+sub-samples into their pixel (``_accumulate``). Approximations against the
+spectral path (``sim.radiometry.radiance`` per ray and wavelength with the
+path's own ``transmission``/``radiance``, then band integration):
+
+* Path transmission is a band factor: the band transmission of the light a
+  curve reflects, B[tau2 e r] / B[e r] (e the sun's, the sky's or the global
+  irradiance), tabulated once per scan at the middle line's irradiance. The
+  background light's reflector is folded in to first order
+  (T(e r s) ~ T(e r) T(e s) / T(e)).
+* The tables are on ``RANGE_NODES_M`` (481 log-spaced nodes, ratio 1.024) and
+  interpolated linearly in range; ranges beyond 50 km take the last node.
+  Path radiance is exact at the nodes (``AtmosphericPath.radiance_components``).
+
+Measured against the spectral path on the same rays: < 1e-5 relative on the
+test's plane-and-box scene (40-190 m, textures with and without clipping, the
+shaded box face lit by the grass; ``tests/sim/test_render.py``), and at most
+2.2e-4 relative on the full MicroScene (ranges up to 1.4 km, the O2-A band
+included; median 3e-8): the worst are leaves lit by leaves in the 720 nm
+band, where the background's first-order transmission errs; without the
+background term it is 4e-5 (930-940 nm water bands).
 """
 
 from __future__ import annotations
@@ -181,7 +211,8 @@ class _Scan:
     to_sun: np.ndarray      # (lines, 3) unit vector to the sun, scene frame
     basis: np.ndarray       # (3m, W) reflectance rows: each material's curve, its family mean, its family std
     z_range: np.ndarray     # (m, 2) texture z-scores between which the family curve is not clipped
-    path_tau: np.ndarray    # (3, K, m + 1, B) band transmission (sun, sky, background light; last row: white)
+    path_tau: np.ndarray    # (3, K, 3m + 1, B) band transmission (sun, sky, background light) of the basis
+                            # rows and (last row) of a white reflector
     path_radiance: np.ndarray  # (K, 3, B) band path-radiance components (``AtmosphericPath.radiance_components``)
 
 
@@ -204,11 +235,11 @@ def _reflectance_basis(world: BuiltWorld) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _path_tables(path: atmos.AtmosphericPath, irr: atmos.SolarIrradiance, reflectance: np.ndarray, m: np.ndarray):
-    """Band-space path tables on ``RANGE_NODES_M``: transmission ``(3, K, m + 1, B)`` and radiance ``(K, 3, B)``.
+    """Band-space path tables on ``RANGE_NODES_M``: transmission ``(3, K, J + 1, B)`` and radiance ``(K, 3, B)``.
 
-    The band transmission of light ``e`` reflected by material ``j`` is
+    The band transmission of light ``e`` reflected by curve ``j`` of ``reflectance`` ``(J, W)`` is
     ``B[tau2 e r_j] / B[e r_j]`` (B: band integration), for ``e`` the sun's, the sky's and the global
-    (background) irradiance; row m is for a white reflector (the specular lobes).
+    (background) irradiance; row J is for a white reflector (the specular lobes).
     """
     tau = path.transmission(RANGE_NODES_M)                                   # (K, W)
     rows = np.vstack([reflectance, np.ones(reflectance.shape[1])])          # (m + 1, W)
@@ -232,6 +263,9 @@ def _scan(ctx: RenderContext) -> _Scan:
         else:
             table_nm, table = ctx.spectral_response
             m = band_matrix(MODEL_WAVELENGTH_NM, response=tabulated_response(table_nm, table, MODEL_WAVELENGTH_NM))
+        # The Gaussians' far tails underflow to subnormal numbers, whose arithmetic is ~100x slower; they weigh
+        # nothing (< 1e-200 of a band), so they are zero here.
+        m = np.where(m < 1e-200, 0.0, m)
         # SPA for every line of the scan at once (the same call in every worker, so the same bits).
         times = np.asarray(ctx.times_utc).astype("datetime64[ns]")
         atm = ctx.atmosphere
@@ -246,7 +280,7 @@ def _scan(ctx: RenderContext) -> _Scan:
         irr = atmos.solar_irradiance(atm, float(zen[mid]), doy)
         path = atmos.AtmosphericPath.build(atm, irr, to_sun[mid])
         basis, z_range = _reflectance_basis(world)
-        tau, lu = _path_tables(path, irr, world.materials.reflectance, m)
+        tau, lu = _path_tables(path, irr, basis, m)
         return _Scan(world, m, path, doy, zen, to_sun, basis, z_range, tau, lu)
 
     return _cached("scan", ctx, make)
@@ -301,62 +335,77 @@ def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
 @njit(cache=True)
 def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, node, frac, phase, bg_mat,
                 sun, sky, back, own_sun, own_sky, own_back, e_sun, e_sky, tau, lu, out):
-    """Sum each hit ray's band radiance into its pixel: ``out[pix] += tau2 (surface terms) + L_u``.
+    """Sum each hit ray's band radiance into its pixel: ``out[pix] += surface + L_u``.
 
-    Per ray i (material m, textured or not) and band b, with the band products of the line's tables
-    (``_line_tables``) or, where ``own[i] >= 0``, the ray's own rows of ``own_sun``/``own_sky``/``own_back``:
-    surface = T_sun (a_sun S + a_spec E_sun) + T_sky (w_sky D + r_spec E_sky) + T_bg f_bg K,
-    K the mean over the background rays that hit something of the background products, T the band
-    transmissions interpolated at the ray's range, L_u the phase-weighted path-radiance components.
+    Per ray i of material m and band b, with the line's band products (``_line_tables``; rows m, and for
+    a textured hit the family mean's row plus z times the std's, each through its own band transmission):
+    surface = T_sun a_sun S + T_sky w_sky D + T_bg f_bg K + W_sun a_spec E_sun + W_sky r_spec E_sky,
+    K the mean background product over the background rays that hit something, T the reflectors' band
+    transmissions and W a white one's, interpolated at the ray's range, and L_u the phase-weighted
+    path-radiance components. Where ``own[i] >= 0`` the ray's ``own_*`` rows (transmission included)
+    replace T S, T D and T K.
     """
-    nm = tau.shape[2] - 1
+    nm = (tau.shape[2] - 1) // 3
     nb = out.shape[1]
     kbg = bg_mat.shape[1]
-    S, D, K = np.empty(nb), np.empty(nb), np.empty(nb)
+    white = 3 * nm
+    K0, K1, G = np.empty(nb), np.empty(nb), np.empty(nb)
+    count, seen = np.zeros(nm, np.int64), np.empty(kbg, np.int64)
     for i in range(pix.shape[0]):
-        m, zi, o = mat[i], z[i], own[i]
-        if o >= 0:
+        m, zi, o, tex = mat[i], z[i], own[i], textured[i]
+        j0 = nm + m if tex else m   # the row of the curve (or the family mean) ...
+        j1 = 2 * nm + m             # ... and of the family std
+        k, t = node[i], frac[i]
+        s = 1.0 - t
+        p = pix[i]
+        if o < 0:
             for b in range(nb):
-                S[b], D[b], K[b] = own_sun[o, b], own_sky[o, b], own_back[o, b]
-        else:
-            if textured[i]:
-                for b in range(nb):
-                    S[b] = sun[nm + m, b] + zi * sun[2 * nm + m, b]
-                    D[b] = sky[nm + m, b] + zi * sky[2 * nm + m, b]
-            else:
-                for b in range(nb):
-                    S[b], D[b] = sun[m, b], sky[m, b]
-            blocked = 0
-            for b in range(nb):
-                K[b] = 0.0
+                K0[b] = 0.0
+                K1[b] = 0.0
+            # The background rays' materials, each once with its count (most hit one or two).
+            blocked, distinct = 0, 0
             for q in range(kbg):
                 mq = bg_mat[i, q]
                 if mq < 0:
                     continue
                 blocked += 1
-                if textured[i]:
-                    for b in range(nb):
-                        K[b] += back[nm + m, mq, b] + zi * back[2 * nm + m, mq, b]
-                else:
-                    for b in range(nb):
-                        K[b] += back[m, mq, b]
-            if blocked > 0:
+                if count[mq] == 0:
+                    seen[distinct] = mq
+                    distinct += 1
+                count[mq] += 1
+            for d in range(distinct):
+                mq = seen[d]
+                c = count[mq] / blocked
+                count[mq] = 0
+                # The background light's own spectral shape through the path, to first order.
                 for b in range(nb):
-                    K[b] /= blocked
-        k, t = node[i], frac[i]
-        s = 1.0 - t
-        p = pix[i]
+                    G[b] = c * ((s * tau[2, k - 1, mq, b] + t * tau[2, k, mq, b])
+                                / (s * tau[2, k - 1, white, b] + t * tau[2, k, white, b]))
+                    K0[b] += back[j0, mq, b] * G[b]
+                if tex:
+                    for b in range(nb):
+                        K1[b] += back[j1, mq, b] * G[b]
+        a, w, f = a_sun[i], w_sky[i], f_bg[i]
+        if o >= 0:
+            for b in range(nb):
+                out[p, b] += a * own_sun[o, b] + w * own_sky[o, b] + f * own_back[o, b]
+        else:
+            for b in range(nb):
+                out[p, b] += ((s * tau[0, k - 1, j0, b] + t * tau[0, k, j0, b]) * a * sun[j0, b]
+                              + (s * tau[1, k - 1, j0, b] + t * tau[1, k, j0, b]) * w * sky[j0, b]
+                              + (s * tau[2, k - 1, j0, b] + t * tau[2, k, j0, b]) * f * K0[b])
+            if tex:
+                for b in range(nb):
+                    out[p, b] += zi * ((s * tau[0, k - 1, j1, b] + t * tau[0, k, j1, b]) * a * sun[j1, b]
+                                       + (s * tau[1, k - 1, j1, b] + t * tau[1, k, j1, b]) * w * sky[j1, b]
+                                       + (s * tau[2, k - 1, j1, b] + t * tau[2, k, j1, b]) * f * K1[b])
+        ws, wk = a_spec[i], r_spec[i]
         for b in range(nb):
-            t_sun = s * tau[0, k - 1, m, b] + t * tau[0, k, m, b]
-            t_sky = s * tau[1, k - 1, m, b] + t * tau[1, k, m, b]
-            t_bg = s * tau[2, k - 1, m, b] + t * tau[2, k, m, b]
-            white_sun = s * tau[0, k - 1, nm, b] + t * tau[0, k, nm, b]
-            white_sky = s * tau[1, k - 1, nm, b] + t * tau[1, k, nm, b]
-            path = 0.0
-            for j in range(3):
-                path += phase[i, j] * (s * lu[k - 1, j, b] + t * lu[k, j, b])
-            out[p, b] += (t_sun * a_sun[i] * S[b] + white_sun * a_spec[i] * e_sun[b] + t_sky * w_sky[i] * D[b]
-                          + white_sky * r_spec[i] * e_sky[b] + t_bg * f_bg[i] * K[b] + path)
+            out[p, b] += ((s * tau[0, k - 1, white, b] + t * tau[0, k, white, b]) * ws * e_sun[b]
+                          + (s * tau[1, k - 1, white, b] + t * tau[1, k, white, b]) * wk * e_sky[b]
+                          + phase[i, 0] * (s * lu[k - 1, 0, b] + t * lu[k, 0, b])
+                          + phase[i, 1] * (s * lu[k - 1, 1, b] + t * lu[k, 1, b])
+                          + phase[i, 2] * (s * lu[k - 1, 2, b] + t * lu[k, 2, b]))
 
 
 def _line_tables(scan: _Scan, irr: atmos.SolarIrradiance):
@@ -382,43 +431,44 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
     miss = np.flatnonzero(~hits.hit)
     shape = atmos.sky_radiance_shape(rays.dirs[miss], to_sun, atm.sky_type)
     out += np.bincount(miss // k2, weights=shape, minlength=samples)[:, None] * e_sky[None, :]
-    if len(h):
-        mat = hits.material[h].astype(np.int64)
-        Ns = hits.shading_normal[h].astype(float)
-        to_viewer = -rays.dirs[h]
-        cos_sun = np.clip(Ns @ to_sun, 0.0, 1.0)
-        a_sun = rays.visibility * cos_sun
-        rho = table.specular_rho[mat]
-        a_spec = a_sun * ward_brdf(Ns, to_sun, to_viewer, rho, table.specular_alpha[mat])
-        r_spec = rho * atmos.sky_radiance_shape(mirror_direction(Ns, to_viewer), to_sun, atm.sky_type)
-        z = hits.texture_z[h, 0].astype(float) if scan.world.library else np.full(len(h), np.nan)
-        textured = np.isfinite(z)
-        lo, hi = scan.z_range[mat, 0], scan.z_range[mat, 1]
-        clipped = np.flatnonzero(textured & ((z < lo) | (z > hi)))
-        own = np.full(len(h), -1, np.int64)
-        own[clipped] = np.arange(len(clipped))
-        o_sun, o_sky, o_back = _clipped_rows(scan, irr, mat[clipped], z[clipped], rays.background[clipped])
-        rng = np.asarray(hits.t, float)[h]
-        if np.any(~np.isfinite(rng)) or np.any(rng < 0):
-            raise ValueError("range_m: ranges must be finite and non-negative")
-        nodes = RANGE_NODES_M
-        node = np.clip(np.searchsorted(nodes, rng, side="right"), 1, nodes.size - 1)
-        frac = np.clip((rng - nodes[node - 1]) / (nodes[node] - nodes[node - 1]), 0.0, 1.0)
-        _accumulate(h // k2, mat, textured, np.where(textured, z, 0.0), own, a_sun, rays.sky_weight,
-                    1.0 - rays.sky_view, a_spec, r_spec, node, frac, scan.path.phase_weights(rays.dirs[h]),
-                    rays.background, sun, sky, back, o_sun, o_sky, o_back, e_sun, e_sky, scan.path_tau,
-                    scan.path_radiance, out)
+    if not len(h):
+        return out / k2
+    rng = np.asarray(hits.t, float)[h]
+    if np.any(~np.isfinite(rng)) or np.any(rng < 0):
+        raise ValueError("range_m: ranges must be finite and non-negative")
+    mat = hits.material[h].astype(np.int64)
+    Ns = hits.shading_normal[h].astype(float)
+    to_viewer = -rays.dirs[h]
+    a_sun = rays.visibility * np.clip(Ns @ to_sun, 0.0, 1.0)
+    rho = table.specular_rho[mat]
+    a_spec = a_sun * ward_brdf(Ns, to_sun, to_viewer, rho, table.specular_alpha[mat])
+    r_spec = rho * atmos.sky_radiance_shape(mirror_direction(Ns, to_viewer), to_sun, atm.sky_type)
+    z = hits.texture_z[h, 0].astype(float) if scan.world.library else np.full(len(h), np.nan)
+    textured = np.isfinite(z)
+    clipped = np.flatnonzero(textured & ((z < scan.z_range[mat, 0]) | (z > scan.z_range[mat, 1])))
+    own = np.full(len(h), -1, np.int64)
+    own[clipped] = np.arange(len(clipped))
+    o_sun, o_sky, o_back = _clipped_rows(scan, irr, mat[clipped], z[clipped], rays.background[clipped],
+                                         rng[clipped])
+    nodes = RANGE_NODES_M
+    node = np.clip(np.searchsorted(nodes, rng, side="right"), 1, nodes.size - 1)
+    frac = np.clip((rng - nodes[node - 1]) / (nodes[node] - nodes[node - 1]), 0.0, 1.0)
+    _accumulate(h // k2, mat, textured, np.where(textured, z, 0.0), own, a_sun, rays.sky_weight,
+                1.0 - rays.sky_view, a_spec, r_spec, node, frac, scan.path.phase_weights(rays.dirs[h]),
+                rays.background, sun, sky, back, o_sun, o_sky, o_back, e_sun, e_sky, scan.path_tau,
+                scan.path_radiance, out)
     return out / k2
 
 
-def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat):
-    """Sun, sky and background band products ``(n, B)`` of textured hits whose family curve clips at [0, 1],
-    from their spectra (``family_curve``): the products are not linear in z there."""
+def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat, range_m):
+    """Sun, sky and background band products ``(n, B)``, through the path, of textured hits whose family
+    curve clips at [0, 1], from their spectra (``family_curve``): the products are not linear in z there."""
     wl, m, lib, table = scan.world.materials.wavelength_nm, scan.bands, scan.world.library, scan.world.materials
     r = np.zeros((len(mat), wl.size))
     for j in np.unique(mat):
         sel = mat == j
         r[sel] = family_curve(lib[j], z[sel], wl)
+    r *= scan.path.transmission(range_m)
     counts = np.zeros((len(mat), len(table.names)))
     rows, cols = np.nonzero(bg_mat >= 0)
     np.add.at(counts, (rows, bg_mat[rows, cols]), 1.0)

@@ -56,7 +56,8 @@ class RegisterBank:
 
     def __init__(self, regmap: RegisterMap, cfg: WeatherConfig, state: SharedState, seed: int):
         self.regmap, self.state = regmap, state
-        self.t_start = time.time()
+        self.t_start = time.time() + cfg.emulator.clock_offset_s
+        self.offset = cfg.emulator.clock_offset_s
         self.scale = cfg.emulator.time_scale
         self.model = WeatherModel(cfg.emulator, seed, self.t_start)
         self.device_word = int(cfg.model[-1]) if cfg.model[-1:].isdigit() else 0
@@ -66,7 +67,7 @@ class RegisterBank:
         self.size = max(r.address + r.count for r in regmap.registers) + 2
 
     def weather_time(self) -> float:
-        return self.t_start + (time.time() - self.t_start) * self.scale
+        return self.t_start + (time.time() + self.offset - self.t_start) * self.scale
 
     def _value(self, reg: Register, t: float) -> float | None:
         if reg.quantity == "device_id":

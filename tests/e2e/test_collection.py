@@ -120,7 +120,7 @@ async def test_device_lost_mid_scan_aborts_with_the_device_and_the_next_hour_run
     await ctl.start()
     try:
         async def lose():
-            await wait_for(lambda: ctl.context and ctl.context.acquisition and ctl.context.acquisition.open_lines > 20)
+            await wait_for(lambda: ctl.engine.phase == "scan" and ctl.context.acquisition.open_lines > 20)
             emus.inject("spectrometer", "mute")
 
         killer = asyncio.ensure_future(lose())
@@ -168,7 +168,7 @@ async def test_weather_over_the_limit_suspends_with_the_hardware_safe_and_resume
 
         # The same during the panorama: the hour is aborted, the hardware made safe.
         async def gust():
-            await wait_for(lambda: ctl.context.acquisition and ctl.context.acquisition.open_lines > 10)
+            await wait_for(lambda: ctl.engine.phase == "scan" and ctl.context.acquisition.open_lines > 10)
             wind.limit = -1.0
 
         g = asyncio.ensure_future(gust())

@@ -30,11 +30,11 @@ MATERIALS = ("grass_canopy", "dirt", "white_tarp")
 class PlaneAndBoxTracer:
     """Ground z = 0 (dirt for x < 5 m, grass beyond; object 0) and a white box (object 1), as sim.tracer.Tracer.
 
-    ``textured``: a texture map on the ground whose z-score is +2 north of y = 0 and -2 south of it.
+    ``textured``: a texture map on the ground whose z-score is +``z`` north of y = 0 and -``z`` south of it.
     """
 
-    def __init__(self, textured: bool = False):
-        self.textured = textured
+    def __init__(self, textured: bool = False, z: float = 2.0):
+        self.textured, self.z = textured, z
 
     def trace(self, origins, directions):
         O, D = np.asarray(origins, float), np.asarray(directions, float)
@@ -58,7 +58,7 @@ class PlaneAndBoxTracer:
                                shading_normal=normal.astype(np.float32),
                                material=np.where(hit, material, -1).astype(np.int32),
                                object=np.where(hit, on_box.astype(int), -1).astype(np.int32),
-                               texture_z=np.where(hit & ~on_box & self.textured, np.where(P[:, 1] > 0, 2.0, -2.0),
+                               texture_z=np.where(hit & ~on_box & self.textured, np.where(P[:, 1] > 0, self.z, -self.z),
                                                   np.nan)[:, None].astype(np.float32))
 
     def _from(self, points, normals):
@@ -79,10 +79,11 @@ class PlaneAndBoxTracer:
 @dataclass(frozen=True)
 class PlaneAndBox:
     textured: bool = False
+    texture_z: float = 2.0
 
     def build(self) -> BuiltWorld:
         library = tuple(LIBRARY[m] for m in MATERIALS) if self.textured else None
-        return BuiltWorld(PlaneAndBoxTracer(self.textured), material_table(MATERIALS), library)
+        return BuiltWorld(PlaneAndBoxTracer(self.textured, self.texture_z), material_table(MATERIALS), library)
 
 
 LINES, DARK = 16, 2
@@ -240,3 +241,60 @@ def test_texture_maps_pick_from_the_material_family(context, whole):
     ground = (whole["material"][lines] >= 0) & (whole["object"][lines] == 0) & (whole["shadow"][lines] == 0)
     assert ground[:2].sum() > 10 and ground[2:].sum() > 10
     assert np.all(ratio[:2][ground[:2]] > 1.01) and np.all(ratio[2:][ground[2:]] < 0.99)
+
+
+def _spectral_line(scan, ctx, line, rays):
+    """The reference: Schott's big equation per ray and wavelength (``sim.radiometry.radiance``) with the path's
+    own spectral transmission and radiance, the sub-samples' spectra averaged, then band-integrated."""
+    from sim import atmosphere as atmos
+    from sim.materials import family_curve
+    from sim.radiometry import mirror_direction, radiance
+
+    table, atm, irr, hits, h = scan.world.materials, ctx.atmosphere, rays.irradiance, rays.hits, rays.h
+    to_sun = scan.to_sun[line]
+    n = len(rays.dirs)
+    L = np.zeros((n, table.wavelength_nm.size))
+    miss = ~hits.hit
+    L[miss] = atmos.sky_radiance(rays.dirs[miss], to_sun, irr.E_diffuse, atm.sky_type)
+    mat, Ns, to_viewer = hits.material[h], hits.shading_normal[h].astype(float), -rays.dirs[h]
+    refl = table.reflectance[mat]
+    z = hits.texture_z[h, 0] if scan.world.library else np.full(len(h), np.nan)
+    for m in np.unique(mat[np.isfinite(z)]):
+        sel = (mat == m) & np.isfinite(z)
+        refl[sel] = family_curve(scan.world.library[m], z[sel], table.wavelength_nm)
+    counts = np.stack([(rays.background == j).sum(1) for j in range(len(table.names))], 1).astype(float)
+    L_b = counts / np.maximum(counts.sum(1, keepdims=True), 1) @ table.reflectance * (irr.E_global_horizontal / np.pi)
+    L[h] = radiance(refl, Ns @ to_sun, rays.visibility, rays.sky_view, irr.E_dir_normal, irr.E_diffuse,
+                    sky_weight=rays.sky_weight, background=L_b, path_transmission=scan.path.transmission(hits.t[h]),
+                    path_radiance=scan.path.radiance(hits.t[h], rays.dirs[h]), specular_rho=table.specular_rho[mat],
+                    specular_alpha=table.specular_alpha[mat], normal=Ns, to_viewer=to_viewer, to_sun=to_sun,
+                    sky_mirror_radiance=atmos.sky_radiance(mirror_direction(Ns, to_viewer), to_sun, irr.E_diffuse,
+                                                           atm.sky_type))
+    k = ctx.oversampling ** 2
+    return L.reshape(-1, k, L.shape[1]).mean(axis=1) @ scan.bands.T
+
+
+@pytest.mark.parametrize("texture_z", [2.0, 6.0])  # 6: the grass family curve clips at [0, 1] (spectral rows)
+def test_band_space_shading_equals_the_spectral_big_equation(context, texture_z):
+    from sim.render import _scan, _shade, _trace_line
+
+    ctx = replace(context, world=PlaneAndBox(textured=True, texture_z=texture_z))
+    scan = _scan(ctx)
+    worst = 0.0
+    for line in (3, 7, 12):   # the box's shaded face (lit by the grass around it) is in line 7
+        rays = _trace_line(scan, ctx, line)
+        fast, exact = _shade(scan, ctx, line, rays), _spectral_line(scan, ctx, line, rays)
+        worst = max(worst, np.abs(fast / exact - 1.0).max())
+    assert worst < 5e-5, f"band-space shading differs from the spectral big equation by {worst:.2e}"
+
+
+def test_path_radiance_components_recombine_to_the_path_radiance():
+    from sim.atmosphere import AtmosphericPath, solar_irradiance
+    from sim.pose import look_direction
+
+    atm = Atmosphere(990.0, 22.0, 60.0)
+    path = AtmosphericPath.build(atm, solar_irradiance(atm, 53.3, 240), look_direction(68.07, 36.7))
+    r = np.array([0.0, 1.0, 30.0, 500.0, 1400.0, 6.0e4])
+    v = look_direction(np.array([10.0, 90.0, 200.0, 68.0, 250.0, 0.0]), np.array([-10.0, -20.0, -30.0, -5.0, -1.0, 0.0]))
+    parts = np.einsum("nj,njw->nw", path.phase_weights(v), path.radiance_components(r))
+    np.testing.assert_allclose(parts, path.radiance(r, v), rtol=1e-12, atol=1e-12)

@@ -1,0 +1,215 @@
+"""A full MISI panorama rendered by ``controller.render.render_to`` on 2 workers, against Mitsuba 3 on the same scan.
+
+Ours: the whole twin as ``microscene render`` makes it (1600 open lines x 800 samples x 70 bands plus 50 dark
+lines at each end, 3x3 sub-samples per pixel, a sun shadow ray and 16 background rays per hit, the atmosphere,
+PSF, noise and counts, ENVI files) on a Dask LocalCluster of 2 processes, from a context built here as the
+collection would log it: MISI from ``configs/sensors/misi.toml``, the mount of ``configs/collection/hourly.toml``,
+the turntable at one IFOV per line from the start angle, 20 Hz line times from 2003-08-28 10:00 EDT (14:00 UTC),
+a default atmosphere and the MicroScene of ``configs/scenes/microscene.toml``.
+
+Mitsuba 3 (``scalar_rgb``, all cores): the same triangles (one PLY per material, opaque: Mitsuba has no
+material-map NULL texels, so it does not re-cast through canopy holes), each line a ``perspective`` sensor
+at the aperture with the line's yaw, 1 x 800 pixels over the same 45 deg (Mitsuba's pixels are uniform in
+tangent, ours in angle), all lines in one ``batch`` sensor, the ``stratified`` sampler at 9 spp (3x3 per pixel),
+the ``direct`` integrator with 1 emitter sample and 16 BSDF (cosine) samples per hit, the sun as a
+``directional`` emitter and a ``constant`` sky; 3 colour channels, no atmosphere, no sensor model. It renders
+``MITSUBA_LINES`` lines spread over the scan and is extrapolated per line to the 1600 (printed as such).
+
+Prints ``name=value`` lines; the headline ``full_panorama_s`` (wall time of ours, counts included) last.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread in this process, as distributed gives its workers: on 2 shared cores OpenBLAS's threads spin
+# against the other work, and the counts stage (correlated noise) ran 13x slower with them (7 s -> 95 s).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import tempfile  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import psutil  # noqa: E402
+
+from controller.collection_config import CollectionConfig  # noqa: E402
+from controller.config import config_path, load  # noqa: E402
+from controller.render import render_to  # noqa: E402
+from sim.atmosphere import Atmosphere  # noqa: E402
+from sim.instrument import Instrument  # noqa: E402
+from sim.pose import look_direction, mount_pose  # noqa: E402
+from sim.render import RenderContext, SceneWorld, _scan, _trace_line  # noqa: E402
+from sim.scene.config import SceneConfig  # noqa: E402
+from sim.site import Site  # noqa: E402
+
+START_UTC = np.datetime64("2003-08-28T14:00:00", "ns")  # 10:00 EDT, the thesis's collection
+WORKERS = 2
+MITSUBA_LINES = 256  # in 4 blocks of 64 across the scan
+HIT_SAMPLE_EVERY = 16  # lines traced again to count the hit sub-samples (for rays/s)
+
+
+def full_context() -> RenderContext:
+    inst = load(config_path("sensors", "misi.toml"), Instrument)
+    site = load(config_path("site", "microscene.toml"), Site)
+    coll = load(config_path("collection", "hourly.toml"), CollectionConfig)
+    mount = coll.mount.mount(site)
+    n = inst.total_lines
+    angles = coll.start_angle_deg + (np.arange(n) - inst.dark_lines_start) * inst.ifov_deg
+    times = START_UTC + np.round(np.arange(n) * 1e9 / inst.line_rate_hz).astype("timedelta64[ns]")
+    closed = np.zeros(n, bool)
+    closed[: inst.dark_lines_start] = True
+    closed[n - inst.dark_lines_end:] = True
+    return RenderContext(instrument=inst, site=site, mount=mount, poses=tuple(mount_pose(a, mount) for a in angles),
+                         times_utc=times, shutter_closed=closed,
+                         atmosphere=Atmosphere(pressure_hpa=1013.25, temperature_c=22.0, relative_humidity_pct=60.0),
+                         world=SceneWorld(load(config_path("scenes", "microscene.toml"), SceneConfig)))
+
+
+class PeakMemory:
+    """Peak of the summed resident memory of this process and all its descendants, sampled every 0.1 s."""
+
+    def __init__(self):
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _sample(self) -> int:
+        me = psutil.Process()
+        total = me.memory_info().rss
+        for child in me.children(recursive=True):
+            try:
+                total += child.memory_info().rss
+            except psutil.Error:
+                pass
+        return total
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self._sample())
+            self._stop.wait(0.1)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._sample())
+
+
+def ours(ctx: RenderContext) -> dict:
+    with tempfile.TemporaryDirectory() as tmp, PeakMemory() as mem:
+        t = time.perf_counter()
+        figures = render_to(Path(tmp), ctx, workers=WORKERS)
+        wall = time.perf_counter() - t
+    return {"wall_s": wall, "peak_gb": mem.peak / 1e9, **figures}
+
+
+def traced_rays(ctx: RenderContext) -> tuple[float, float]:
+    """Rays a panorama traces (primary + shadow + background; NULL-texel re-casts not counted) and the hit
+    fraction of the primary rays, from every ``HIT_SAMPLE_EVERY``-th open line traced again."""
+    scan = _scan(ctx)
+    open_ = np.flatnonzero(~ctx.shutter_closed)
+    frac = np.mean([_trace_line(scan, ctx, int(i)).hits.hit.mean() for i in open_[::HIT_SAMPLE_EVERY]])
+    primary = len(open_) * ctx.instrument.pixels_per_line * ctx.oversampling ** 2
+    return primary * (1.0 + frac * (1 + ctx.sky_rays)), frac
+
+
+def _band_rgb(ctx: RenderContext, spectrum) -> list[float]:
+    b = ctx.instrument.band_index([650.0, 550.0, 450.0])
+    return [float(v) for v in (spectrum @ _scan(ctx).bands.T)[b]]
+
+
+def mitsuba(ctx: RenderContext, lines: np.ndarray) -> dict:
+    import mitsuba as mi
+    import trimesh
+
+    mi.set_variant("scalar_rgb")
+    T = mi.ScalarTransform4f
+    scan = _scan(ctx)
+    scene = scan.world.tracer.scene
+    inst = ctx.instrument
+    mid = int(np.flatnonzero(~ctx.shutter_closed)[ctx.instrument.lines_per_scan // 2])
+    from sim import atmosphere as atmos
+
+    irr = atmos.solar_irradiance(ctx.atmosphere, float(scan.zenith_deg[mid]), scan.dayofyear)
+    with tempfile.TemporaryDirectory() as tmp:
+        shapes = {}
+        for m, name in enumerate(scene.material_names):
+            faces = scene.faces[scene.face_material == m]
+            if not len(faces):
+                continue
+            used, inverse = np.unique(faces, return_inverse=True)
+            mesh = trimesh.Trimesh(scene.vertices[used], inverse.reshape(-1, 3), process=False)
+            path = Path(tmp) / f"{name}.ply"
+            mesh.export(path)
+            shapes[name] = {"type": "ply", "filename": str(path), "face_normals": True,
+                            "bsdf": {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": {
+                                "type": "rgb", "value": _band_rgb(ctx, scan.world.materials.reflectance[m])}}}}
+        half = inst.pixels_per_line * inst.ifov_deg / 2.0
+        centre = inst.scan_angle_start_deg - half
+        sensors = {}
+        for k, line in enumerate(lines):
+            p = ctx.poses[line]
+            o = np.array([p.x_m, p.y_m, p.z_m])
+            sensors[f"line{k:05d}"] = {
+                "type": "perspective", "fov": 2.0 * half, "fov_axis": "y",
+                "to_world": T().look_at(origin=o.tolist(), target=(o + look_direction(p.yaw_deg, centre)).tolist(),
+                                        up=[0.0, 0.0, 1.0]),
+                "film": {"type": "hdrfilm", "width": 1, "height": inst.pixels_per_line}}
+        t = time.perf_counter()
+        mscene = mi.load_dict({
+            "type": "scene",
+            "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": ctx.sky_rays},
+            "sensor": {"type": "batch", **sensors,
+                       "film": {"type": "hdrfilm", "width": len(lines), "height": inst.pixels_per_line,
+                                "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                       "sampler": {"type": "stratified", "sample_count": ctx.oversampling ** 2}},
+            "sun": {"type": "directional", "direction": (-scan.to_sun[mid]).tolist(),
+                    "irradiance": {"type": "rgb", "value": _band_rgb(ctx, irr.E_dir_normal)}},
+            "sky": {"type": "constant", "radiance": {"type": "rgb", "value": _band_rgb(ctx, irr.E_diffuse / np.pi)}},
+            **shapes})
+        load_s = time.perf_counter() - t
+        t = time.perf_counter()
+        img = np.array(mi.render(mscene, spp=ctx.oversampling ** 2))
+        render_s = time.perf_counter() - t
+    return {"load_s": load_s, "render_s": render_s, "finite": bool(np.isfinite(img).all()),
+            "mean_rgb": img.reshape(-1, 3).mean(axis=0)}
+
+
+def main():
+    ctx = full_context()
+    inst = ctx.instrument
+    open_lines = int((~ctx.shutter_closed).sum())
+    # Ours first, from a bare parent process (its peak memory is ours alone); then the ray count and Mitsuba.
+    ours_fig = ours(ctx)
+    rays, hit_frac = traced_rays(ctx)
+    open_ = np.flatnonzero(~ctx.shutter_closed)
+    block = MITSUBA_LINES // 4
+    picks = np.concatenate([open_[s: s + block] for s in np.linspace(0, len(open_) - block, 4).astype(int)])
+    mit = mitsuba(ctx, picks)
+    mit_s = mit["load_s"] + mit["render_s"] * open_lines / len(picks)
+    wall = ours_fig["wall_s"]
+    print(f"lines={inst.lines_per_scan} samples={inst.pixels_per_line} bands={inst.bands} "
+          f"dark_lines={inst.dark_lines_start + inst.dark_lines_end} oversampling={ctx.oversampling} "
+          f"sky_rays={ctx.sky_rays} workers={WORKERS}")
+    print(f"render_s={ours_fig['render_s']:.1f}")
+    print(f"counts_s={ours_fig['counts_s']:.1f}")
+    print(f"primary_hit_fraction={hit_frac:.3f}")
+    print(f"rays_per_s={rays / wall:.3e}")
+    print(f"peak_mem_gb={ours_fig['peak_gb']:.2f}")
+    print(f"mitsuba_lines_rendered={len(picks)}")
+    print(f"mitsuba_load_s={mit['load_s']:.1f}")
+    print(f"mitsuba_render_s={mit['render_s']:.1f}")
+    print(f"mitsuba_image_finite={mit['finite']}")
+    print("mitsuba_mean_rgb=" + ",".join(f"{v:.2f}" for v in mit["mean_rgb"]))
+    print(f"mitsuba_s_extrapolated={mit_s:.1f}")
+    print(f"ratio_mitsuba_over_ours={mit_s / wall:.2f}")
+    print(f"full_panorama_s={wall:.1f}")
+
+
+if __name__ == "__main__":
+    main()
