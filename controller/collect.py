@@ -297,7 +297,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=config_path("collection", "hourly.toml"),
                    help="collection config (TOML)")
     p.add_argument("--socket", type=Path, default=None,
-                   help=f"control socket for the TUI (default {default_socket_path()})")
+                   help=f"control socket for the TUI (default {default_socket_path()}; an emulated run: control-emulated-<pid>.sock beside it)")
     p.add_argument("--fault", action="append", default=[], metavar="DEVICE:KIND[=P]",
                    help="with --emulated: a fault the emulators play from the start (repeatable)")
     p.add_argument("--emulated-time", default=None, metavar="ISO|now",
@@ -389,12 +389,22 @@ def station(args):
         emus.stop()
 
 
+def control_socket_for(args) -> Path:
+    """The TUI's socket: ``--socket``, else the default one for the field controller; an emulated run gets its
+    own (``control-emulated-<pid>.sock`` beside it) so test runs and demos never collide with each other or
+    with a real station's controller on the same machine."""
+    if args.socket:
+        return args.socket
+    path = default_socket_path()
+    return path.with_name(f"control-emulated-{os.getpid()}.sock") if args.emulated else path
+
+
 def make_controller(args, devices: Devices) -> Controller:
     cfg = load(args.config, CollectionConfig)
     base = load(config_path("sensors", "misi.toml"), Instrument)
     site = load(config_path("site", "microscene.toml"), Site)
     return Controller(devices, config=cfg, config_file=args.config, instrument=cfg.instrument(base, args.quick),
-                      site=site, out_root=args.out, socket_path=args.socket or default_socket_path(), quick=args.quick,
+                      site=site, out_root=args.out, socket_path=control_socket_for(args), quick=args.quick,
                       seed=getattr(args, "seed", 0), truth=None if getattr(args, "truth", None) is None else str(args.truth))
 
 

@@ -128,7 +128,8 @@ def _client(workers: int, scheduler: str | None):
 
     if scheduler:
         return Client(scheduler, timeout="30s"), None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    # The scheduler serves its health/metrics routes even without a dashboard: a free loopback port, not 8787.
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                            host="127.0.0.1", silence_logs=40)
     return Client(cluster), cluster
 

@@ -32,7 +32,7 @@ is left for the loop to report as unexplained).
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import special
@@ -59,6 +59,8 @@ class EffectSpec:
     reshapes_noise: bool = True
     #: Non-numeric parameters (e.g. which material) that select rather than tune.
     selectors: tuple = ()
+    #: Does the operator's output depend affinely on the parameters (so a fit is one linear solve)?
+    linear: bool = False
 
 
 @dataclass
@@ -78,6 +80,9 @@ class Context:
     range_m: np.ndarray | None = None          #: (lines, samples) [m], for diagnostics
     #: effect name -> derivative cube d(cube)/d(parameter), for scene effects applied by linearisation
     linearisation: dict = field(default_factory=dict)
+    #: (min, max) band centre [nm] the spectral shapes' Legendre variable spans; default this context's bands.
+    #: A context narrowed to some bands (:meth:`select_bands`) keeps its parent's, so parameters mean the same.
+    wavelength_span_nm: tuple | None = None
 
     def __post_init__(self):
         self.shutter_closed = np.asarray(self.shutter_closed, bool)
@@ -106,6 +111,21 @@ class Context:
             return self.bias[:, None, :]
         return self.bias[None, None, :]
 
+    @property
+    def span_nm(self) -> tuple[float, float]:
+        if self.wavelength_span_nm is not None:
+            return tuple(map(float, self.wavelength_span_nm))
+        return float(self.wavelength_nm.min()), float(self.wavelength_nm.max())
+
+    def select_bands(self, bands) -> "Context":
+        """This context on a subset of the bands (indices or a boolean mask), spectral parameters unchanged."""
+        idx = np.flatnonzero(bands) if np.asarray(bands).dtype == bool else np.asarray(bands, int)
+        cov = None if self.noise_covariance is None else np.asarray(self.noise_covariance)[np.ix_(idx, idx)]
+        return replace(self, bias=self.bias[..., idx], gain=self.gain[idx], wavelength_nm=self.wavelength_nm[idx],
+                       lobe_spectrum=None if self.lobe_spectrum is None else np.asarray(self.lobe_spectrum)[idx],
+                       noise_covariance=cov, wavelength_span_nm=self.span_nm,
+                       linearisation={k: v[..., idx] for k, v in self.linearisation.items()})
+
     def material_index(self, material) -> int:
         if isinstance(material, str):
             if material not in self.material_names:
@@ -129,26 +149,26 @@ _g_p, _g_b = _spectral("error", -0.5, 1.0, 0.5)
 EFFECTS: dict[str, EffectSpec] = {s.name: s for s in (
     EffectSpec("stray_light", _sl_p, _sl_b, "counts", {"counts": "counts"},
                "additive counts while the shutter is open (level and Legendre shape over the bands)",
-               reshapes_noise=False),
+               reshapes_noise=False, linear=True),
     EffectSpec("dark_drift", _dd_p, _dd_b, "counts", {"start": "counts", "end": "counts"},
                "bias offset at the centre of the start and the end dark region, linear in line between",
-               reshapes_noise=False),
+               reshapes_noise=False, linear=True),
     EffectSpec("gain", _g_p, _g_b, "counts", {"error": "fraction"},
-               "per-band gain error: signal above bias times (1 + error)"),
+               "per-band gain error: signal above bias times (1 + error)", linear=True),
     EffectSpec("psf", {"sigma_px": 0.0}, {"sigma_px": (0.0, 3.0)}, "radiance", {"sigma_px": "px"},
                "optics wider than declared: extra isotropic Gaussian blur"),
     EffectSpec("defocus", {"sigma_px": 0.0, "onset": 0.5}, {"sigma_px": (0.0, 4.0), "onset": (0.0, 0.9)},
                "radiance", {"sigma_px": "px at the last sample", "onset": "fraction of the line"},
                "blur growing toward the near field: sigma(s) = sigma_px * max(0, s/(S-1) - onset) / (1 - onset)"),
     EffectSpec("band_shift", {"d_lambda_nm": 0.0}, {"d_lambda_nm": (-10.0, 10.0)}, "radiance",
-               {"d_lambda_nm": "nm"}, "band centres off by d_lambda: L(lambda + d) ~ L + d dL/dlambda"),
+               {"d_lambda_nm": "nm"}, "band centres off by d_lambda: L(lambda + d) ~ L + d dL/dlambda", linear=True),
     EffectSpec("noise", {"scale": 1.0}, {"scale": (1.0, 4.0)}, "counts", {"scale": "x declared sigma"},
                "band covariance scale^2 times the declared one (adds the difference; needs rng)"),
     EffectSpec("pose_lag", {"dt_s": 0.0}, {"dt_s": (-1.0, 1.0)}, "radiance", {"dt_s": "s"},
                "logged angle lags the true one by dt: line i shows the model's line i + dt * line_rate"),
     EffectSpec("sun_azimuth", {"d_phi_deg": 0.0}, {"d_phi_deg": (-30.0, 30.0)}, "scene", {"d_phi_deg": "deg"},
                "scene north off by d_phi: needs re-renders (applied through ctx.linearisation)",
-               reshapes_noise=False),
+               reshapes_noise=False, linear=True),
     EffectSpec("missing_object", {"line_frac": 0.5, "sample_frac": 0.5, "radius_px": 0.0, "radiance": 0.0},
                {"line_frac": (0.0, 1.0), "sample_frac": (0.0, 1.0), "radius_px": (0.0, 200.0),
                 "radiance": (0.0, 1000.0)}, "scene",
@@ -157,11 +177,11 @@ EFFECTS: dict[str, EffectSpec] = {s.name: s for s in (
                "an object absent from the model: stand-in grey disk occluding the scene"),
     EffectSpec("material_scale", {"material": "", "factor": 1.0}, {"factor": (0.25, 4.0)}, "radiance",
                {"factor": "x library curve"}, "one material brighter or darker than its library curve",
-               selectors=("material",)),
+               selectors=("material",), linear=True),
     EffectSpec("specular", {"amplitude": 0.0}, {"amplitude": (0.0, 1000.0)}, "radiance",
                {"amplitude": "W m-2 sr-1 um-1 per unit lobe"},
                "a specular lobe the model lacks: amplitude * lobe image * lobe spectrum",
-               reshapes_noise=False),
+               reshapes_noise=False, linear=True),
 )}
 
 #: The order in which several effects are applied: the scene, then the optics, then the electronics.
@@ -185,11 +205,15 @@ def check_params(name: str, params: Mapping) -> dict:
     return full
 
 
-def spectral_values(params: Mapping, key: str, wavelength_nm) -> np.ndarray:
-    """Per-band values ``(bands,)`` of a smooth spectral parameter: level + p1 P1(x) + p2 P2(x), x in [-1, 1]."""
+def spectral_values(params: Mapping, key: str, wavelength_nm, span_nm: tuple | None = None) -> np.ndarray:
+    """Per-band values ``(bands,)`` of a smooth spectral parameter: level + p1 P1(x) + p2 P2(x), x in [-1, 1].
+
+    ``x`` maps ``span_nm`` (default: the bands' own min and max) onto [-1, 1].
+    """
     w = np.asarray(wavelength_nm, float)
-    span = w.max() - w.min()
-    x = (2.0 * (w - w.min()) / span - 1.0) if span > 0 else np.zeros_like(w)
+    w0, w1 = (w.min(), w.max()) if span_nm is None else span_nm
+    span = w1 - w0
+    x = (2.0 * (w - w0) / span - 1.0) if span > 0 else np.zeros_like(w)
     return params[key] + params.get(f"{key}_p1", 0.0) * x + params.get(f"{key}_p2", 0.0) * 0.5 * (3 * x * x - 1)
 
 
@@ -331,17 +355,17 @@ def apply(name: str, params: Mapping, cube: np.ndarray, ctx: Context, *, domain:
         raise ValueError(f"{name}: acts on raw counts; apply it with domain='counts'")
     if name == "stray_light":
         out = cube.copy()
-        out[_open_lines(ctx)] += spectral_values(p, "counts", ctx.wavelength_nm)
+        out[_open_lines(ctx)] += spectral_values(p, "counts", ctx.wavelength_nm, ctx.span_nm)
         return out
     if name == "dark_drift":
         c0, c1 = _dark_centres(ctx)
         t = (np.arange(cube.shape[0]) - c0) / (c1 - c0)
-        a, b = spectral_values(p, "start", ctx.wavelength_nm), spectral_values(p, "end", ctx.wavelength_nm)
+        a, b = (spectral_values(p, k, ctx.wavelength_nm, ctx.span_nm) for k in ("start", "end"))
         return cube + (a + t[:, None] * (b - a))[:, None, :]
     bias = (np.broadcast_to(ctx.bias_cube(cube.shape[0]), (cube.shape[0], 1, cube.shape[2]))
             if domain == "counts" else np.zeros((cube.shape[0], 1, 1)))
     if name == "gain":
-        return bias + (1.0 + spectral_values(p, "error", ctx.wavelength_nm)) * (cube - bias)
+        return bias + (1.0 + spectral_values(p, "error", ctx.wavelength_nm, ctx.span_nm)) * (cube - bias)
     if name == "noise":
         if p["scale"] == 1.0:
             return cube.copy()

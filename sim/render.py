@@ -242,11 +242,11 @@ def _path_tables(path: atmos.AtmosphericPath, irr: atmos.SolarIrradiance, reflec
     (background) irradiance; row J is for a white reflector (the specular lobes).
     """
     tau = path.transmission(RANGE_NODES_M)                                   # (K, W)
-    rows = np.vstack([reflectance, np.ones(reflectance.shape[1])])          # (m + 1, W)
+    rows = np.vstack([reflectance, np.ones(reflectance.shape[1])])          # (J + 1, W)
     out = []
     for e in (irr.E_dir_normal, irr.E_diffuse, irr.E_global_horizontal):
         light = rows * e
-        num = (tau[:, None, :] * light[None]) @ m.T                          # (K, m + 1, B)
+        num = (tau[:, None, :] * light[None]) @ m.T                          # (K, J + 1, B)
         den = light @ m.T
         flat = (tau * e) @ m.T / np.maximum(e @ m.T, 1e-300)
         out.append(np.where(den > 0, num / np.where(den > 0, den, 1.0), flat[:, None, :]))

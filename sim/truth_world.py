@@ -137,7 +137,9 @@ def _reflect(i: np.ndarray, n: int) -> np.ndarray:
 class TruthWorld:
     """A pre-rendered truth panorama and the per-exposure imaging of one line."""
 
-    def __init__(self, spec: TruthSpec, *, log=None):
+    def __init__(self, spec: TruthSpec, *, panorama: tuple[float, np.ndarray] | None = None, log=None):
+        """``panorama``: ``(a0, fine panorama)`` of another world (:attr:`fine_panorama`) with the same scene
+        effects and geometry, e.g. another profile's electronics and optics, instead of rendering it again."""
         self.spec = spec
         inst = spec.instrument
         self.samples, self.bands = inst.pixels_per_line, inst.bands
@@ -165,7 +167,13 @@ class TruthWorld:
         a0, a1 = sorted(spec.angle_range_deg)
         self.a0 = a0 - margin
         n_fine = int(np.ceil((a1 + margin - self.a0) / self.fine))
-        self.panorama = self._prerender(n_fine, log)          # (n_fine, samples, bands) radiance
+        if panorama is None:
+            self.panorama = self._prerender(n_fine, log)       # (n_fine, samples, bands) radiance
+        else:
+            self.a0, self.panorama = panorama
+            if self.panorama.shape[1:] != (self.samples, self.bands):
+                raise ValueError(f"panorama: {self.panorama.shape[1:]} samples x bands, this spec images "
+                                 f"{(self.samples, self.bands)}")
         g = spec.params("gain")
         self.gain_factor = 1.0 + (0.0 if g is None else spectral_values(g, "error", inst.band_center_nm))
         sl = spec.params("stray_light")
@@ -179,6 +187,11 @@ class TruthWorld:
         # Centres of the two dark regions (line indices of the acquisition), for the drift.
         self.dark_centres = ((inst.dark_lines_start - 1) / 2.0,
                              inst.dark_lines_start + inst.lines_per_scan + (inst.dark_lines_end - 1) / 2.0)
+
+    @property
+    def fine_panorama(self) -> tuple[float, np.ndarray]:
+        """``(angle of the first fine cell's start [deg], panorama (n_fine, samples, bands))``."""
+        return self.a0, self.panorama
 
     # -- the panorama -----------------------------------------------------------------------------------------
     def _prerender(self, n_fine: int, log) -> np.ndarray:

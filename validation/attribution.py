@@ -141,15 +141,13 @@ def coregister(measured: np.ndarray, synthetic: np.ndarray, max_shift: int = 8) 
 
 def _corr_area(w: np.ndarray) -> tuple[float, float]:
     """Integrated autocorrelation length along lines and along samples of a whitened residual (0 where unused)."""
-    total = float((w * w).sum()) or 1.0
+    total = float(np.vdot(w, w)) or 1.0
     taus = []
-    for axis in (0, 1):
+    for a in (np.ascontiguousarray(w), np.ascontiguousarray(w.transpose(1, 0, 2))):
         tau = 1.0
-        n = w.shape[axis]
+        n = a.shape[0]
         for k in range(1, min(_LAGS, n - 1) + 1):
-            a = np.take(w, np.arange(k, n), axis=axis)
-            b = np.take(w, np.arange(0, n - k), axis=axis)
-            rho = float((a * b).sum()) / total
+            rho = float(np.vdot(a[k:].ravel(), a[:-k].ravel())) / total  # contiguous slices: no copies
             if rho <= 0:
                 break
             tau += 2.0 * rho
@@ -183,6 +181,7 @@ class _Fit:
     cv_gain: float = float("nan")
     phi: float = 1.0
     area: float = 1.0
+    resid: np.ndarray | None = None  #: whitened residual on the fit's mask (exact-noise fits), flattened
 
     @property
     def pair(self):
@@ -250,7 +249,7 @@ class _Problem:
         bands_ = measured.shape[2]
         self.cov_resid = self.cov_resid * (n_dark - 1) / max(n_dark - bands_ - 2, 1)
         chol = np.linalg.cholesky(self.cov_resid)
-        self.wt = np.linalg.inv(chol).T  # row vector r -> r @ wt is whitened
+        self.wt = np.ascontiguousarray(np.linalg.inv(chol).T)  # row vector r -> r @ wt is whitened
         lines, samples, bands = measured.shape
         self.bias = np.broadcast_to(ctx.bias_cube(lines), (lines, samples, bands)).astype(float)
         if not self.exact:
@@ -279,7 +278,62 @@ class _Problem:
         return float((w[mask] ** 2).sum() + c), sd, w
 
 
-def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_nfev: int = 60) -> _Fit:
+def _bounded_step(A: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``d`` in ``[lo, hi]`` minimising ``d^T A d + 2 g^T d`` (the Gauss-Newton model ``|r + J d|^2``, A = J^T J,
+    g = J^T r), as the k x k bounded least squares ``|L^T d + L^-1 g|^2`` with ``A = L L^T``."""
+    k = len(g)
+    scale = np.sqrt(np.clip(np.diag(A), 1e-300, None))
+    a = A / np.outer(scale, scale) + 1e-10 * np.eye(k)  # scaled to unit diagonal: well conditioned for Cholesky
+    L = np.linalg.cholesky(a)
+    y = -np.linalg.solve(L, g / scale)
+    res = optimize.lsq_linear(L.T, y, bounds=(lo * scale, hi * scale), method="bvls")
+    return res.x / scale
+
+
+def _gauss_newton(fun, x0, lo, hi, *, affine: bool, max_iter: int = 8, r0=None):
+    """Bounded Gauss-Newton (Levenberg-damped) on the residual vector ``fun(x)``.
+
+    The Jacobian is a forward difference, one evaluation per parameter; with
+    ``affine`` (residual affine in ``x``) that Jacobian is exact and one step
+    lands on the bounded optimum, whose residual is then ``r + J d`` without a
+    further evaluation. Returns ``(x, residual, jacobian)``.
+    """
+    x = np.array(x0, float)
+    h = 1e-3 * (hi - lo) if not affine else 0.1 * (hi - lo)
+    r = fun(x) if r0 is None else r0
+    f = float(r @ r)
+    tol = max(0.5, 1e-7 * f)  # an SSR change below half a unit of whitened chi-square decides nothing
+    J = np.zeros((len(r), len(x)))
+    for _ in range(max_iter):
+        for i in range(len(x)):
+            step = h[i] if x[i] + h[i] <= hi[i] else -h[i]
+            xi = x.copy()
+            xi[i] += step
+            J[:, i] = (fun(xi) - r) / step
+        A, g = J.T @ J, J.T @ r
+        if affine:
+            d = _bounded_step(A, g, lo - x, hi - x)
+            return x + d, r + J @ d, J
+        damping, moved = 0.0, False
+        for _ in range(6):
+            d = _bounded_step(A + damping * np.diag(np.diag(A)), g, lo - x, hi - x)
+            if -(2.0 * g @ d + d @ A @ d) < tol:
+                break  # the model promises nothing worth an evaluation: converged
+            rn = fun(x + d)
+            fn = float(rn @ rn)
+            if fn < f:
+                moved = True
+                break
+            damping = 1e-2 if damping == 0 else 10.0 * damping
+        if not moved:
+            break
+        x, r, gain, f = x + d, rn, f - fn, fn
+        if gain < tol:
+            break
+    return x, r, J
+
+
+def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: int = 8) -> _Fit:
     """Bounded least squares of ``cand``'s parameters on top of ``chain`` (held fixed), on ``mask`` pixels."""
     pos = ORDER.index(cand.name)
     before = [e for e in chain if ORDER.index(e[0]) <= pos]
@@ -291,33 +345,31 @@ def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_nfev: i
     if reshapes:
         pre_probe = apply_all(before, prob.probe, ctx)
         pre_bias = apply_all(before, prob.bias, ctx)
-
-    def model(x):
-        p = (cand.name, cand.params(x))
-        out = apply_all(after + [p], pre, ctx) if after else apply_all([p], pre, ctx)
-        return out + prob.noise if prob.exact else out
+    m_mask = prob.m[mask]
 
     def fun(x):
-        r = prob.white(prob.m - model(x))[mask].ravel()
+        p = (cand.name, cand.params(x))
+        out = apply_all(after + [p], pre, ctx)
+        if prob.exact:
+            out += prob.noise
+        r = prob.white(m_mask - out[mask]).ravel()
         if not reshapes:
             return r
-        p = (cand.name, cand.params(x))
         az = apply_all(after + [p], pre_probe, ctx) - apply_all(after + [p], pre_bias, ctx)
-        c = float((prob.wz2[mask] - (prob.white(az)[mask] ** 2).sum(axis=-1)).sum())
+        c = float((prob.wz2[mask] - (prob.white(az[mask]) ** 2).sum(axis=-1)).sum())
         return np.append(r, np.sqrt(max(c + offset, 0.0)))
 
-    # Starts strictly inside the bounds: a start on a bound can stall the trust region there.
+    # Starts strictly inside the bounds: a start on a bound can stall the iteration there.
     inset = 0.01 * (cand.hi - cand.lo)
     starts = [np.clip(x0, cand.lo + inset, cand.hi - inset) for x0 in cand.starts]
-    best = min(starts, key=lambda x0: float((fun(x0) ** 2).sum()))
-    res = optimize.least_squares(fun, best, bounds=(cand.lo, cand.hi), method="trf", x_scale="jac",
-                                 max_nfev=max_nfev)
-    fit = _Fit(cand, res.x)
-    fit.ssr = float((res.fun ** 2).sum()) - offset
-    try:
-        fit.cov = np.linalg.pinv(res.jac.T @ res.jac)
-    except np.linalg.LinAlgError:
-        fit.cov = None
+    tried = [(x0, fun(x0)) for x0 in starts]
+    x0, r0 = min(tried, key=lambda t: float(t[1] @ t[1]))
+    x, r, J = _gauss_newton(fun, x0, cand.lo, cand.hi, affine=EFFECTS[cand.name].linear and not reshapes,
+                            max_iter=max_iter, r0=r0)
+    fit = _Fit(cand, x)
+    fit.ssr = float(r @ r) - offset
+    fit.resid = None if reshapes else r
+    fit.cov = np.linalg.pinv(J.T @ J)
     return fit
 
 
@@ -328,6 +380,7 @@ def _joint(prob: _Problem, fits: list[_Fit], mask) -> list[_Fit]:
     lo = np.concatenate([f.cand.lo for f in fits])
     hi = np.concatenate([f.cand.hi for f in fits])
     offset = 10.0 * float(prob.wz2[mask].sum()) if not prob.exact else 0.0
+    m_mask = prob.m[mask]
 
     def chain(x):
         out, i = [], 0
@@ -338,17 +391,17 @@ def _joint(prob: _Problem, fits: list[_Fit], mask) -> list[_Fit]:
 
     def fun(x):
         ch = chain(x)
-        r = prob.white(prob.m - prob.model(ch))[mask].ravel()
+        r = prob.white(m_mask - prob.model(ch)[mask]).ravel()
         if prob.exact:
             return r
         c, _ = prob.correction(ch, mask)
         return np.append(r, np.sqrt(max(c + offset, 0.0)))
 
-    res = optimize.least_squares(fun, x0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=40)
-    cov = np.linalg.pinv(res.jac.T @ res.jac)
+    x, _, J = _gauss_newton(fun, x0, lo, hi, affine=False, max_iter=4)
+    cov = np.linalg.pinv(J.T @ J)
     out, i = [], 0
     for f, n in zip(fits, sizes):
-        g = dataclasses.replace(f, x=res.x[i:i + n], cov=cov[i:i + n, i:i + n])
+        g = dataclasses.replace(f, x=x[i:i + n], cov=cov[i:i + n, i:i + n], resid=None)
         out.append(g)
         i += n
     return out
@@ -371,13 +424,17 @@ class _Selector:
         prob = self.prob
         bands = prob.m.shape[2]
         n = int(mask.sum()) * bands
-        chain = self.chain + [fit.pair]
-        ssr1, sd, w = prob.ssr(chain, mask)
+        if fit.resid is not None:  # the fit's own residual: no need to evaluate the model again
+            ssr1, sd = fit.ssr, 0.0
+            w = np.zeros(prob.m.shape)
+            w[mask] = fit.resid.reshape(-1, bands)
+        else:
+            ssr1, sd, w = prob.ssr(self.chain + [fit.pair], mask)
         k = len(fit.x)
         fit.ssr, fit.extra = ssr1, 3.0 * sd
         fit.delta_ssr = ssr0 - ssr1
         fit.phi = max(1.0, ssr1 / max(n - k - k_before, 1))
-        tl, ts = _corr_area(np.where(mask[:, :, None], w, 0.0))
+        tl, ts = _corr_area(w if fit.resid is not None else np.where(mask[:, :, None], w, 0.0))
         fit.area = max(1.0, tl * ts)
         fit.delta_bic = (fit.delta_ssr - fit.extra) / (fit.phi * fit.area) - k * math.log(n / fit.area)
 
@@ -390,7 +447,7 @@ class _Selector:
         for train, test in (folds, folds[::-1]):
             if not train.any() or not test.any():
                 return float("nan")
-            f = _fit(prob, self.chain, fit.cand, train, max_nfev=30)
+            f = _fit(prob, self.chain, fit.cand, train, max_iter=4)
             gain += prob.ssr(self.chain, test)[0] - prob.ssr(self.chain + [f.pair], test)[0]
         return gain
 

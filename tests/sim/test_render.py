@@ -295,6 +295,7 @@ def test_path_radiance_components_recombine_to_the_path_radiance():
     atm = Atmosphere(990.0, 22.0, 60.0)
     path = AtmosphericPath.build(atm, solar_irradiance(atm, 53.3, 240), look_direction(68.07, 36.7))
     r = np.array([0.0, 1.0, 30.0, 500.0, 1400.0, 6.0e4])
-    v = look_direction(np.array([10.0, 90.0, 200.0, 68.0, 250.0, 0.0]), np.array([-10.0, -20.0, -30.0, -5.0, -1.0, 0.0]))
+    v = look_direction(np.array([10.0, 90.0, 200.0, 68.0, 250.0, 0.0]),
+                       np.array([-10.0, -20.0, -30.0, -5.0, -1.0, 0.0]))
     parts = np.einsum("nj,njw->nw", path.phase_weights(v), path.radiance_components(r))
     np.testing.assert_allclose(parts, path.radiance(r, v), rtol=1e-12, atol=1e-12)

@@ -1,0 +1,111 @@
+"""``microscene demo [--quick|--full] [--truth FILE] [--run-dir DIR] [--seed N]``: the main job, end to end.
+
+On the embedded default (emulated devices, the MicroScene site): starts the
+emulators with the truth world (``configs/truth/thesis.toml`` unless
+``--truth`` says otherwise), runs one collection as the scheduler would on the
+hour, renders the synthetic twin, calibrates both, validates, closes the loop,
+and prints the report's path as its last line. Every emulator it started is
+stopped when it ends, also on Ctrl-C or an error (``collect`` owns them).
+The quick size (the collection config's ``[quick]`` table) finishes in a few
+minutes on two cores; ``--full`` is the MISI panorama.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from controller.config import config_path
+
+
+def add_arguments(p) -> None:
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", dest="full", action="store_false", help="the quick size (default)")
+    size.add_argument("--full", dest="full", action="store_true", help="the full MISI panorama (1600 x 800 x 70)")
+    p.set_defaults(full=False)
+    p.add_argument("--truth", type=Path, default=config_path("truth", "thesis.toml"),
+                   help="truth profile of the emulated world (default: configs/truth/thesis.toml)")
+    p.add_argument("--run-dir", type=Path, default=Path("runs"), help="where records go (default: runs/)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the emulators, the noise and the loop")
+    p.add_argument("--workers", type=int, default=None, help="render worker processes (default: the CPU count)")
+
+
+class Progress:
+    """Steps on stderr with elapsed time, so a person sees where the demo is."""
+
+    def __init__(self, steps: int):
+        self.steps, self.i, self.t0 = steps, 0, time.perf_counter()
+
+    def step(self, what: str) -> None:
+        self.i += 1
+        self.say(f"[{self.i}/{self.steps}] {what}")
+
+    def say(self, msg: str) -> None:
+        print(f"demo {time.perf_counter() - self.t0:6.1f}s  {msg}", file=sys.stderr, flush=True)
+
+
+def collect_args(args) -> argparse.Namespace:
+    from controller.collect import add_arguments as collect_arguments
+
+    p = argparse.ArgumentParser()
+    collect_arguments(p)
+    argv = ["--emulated", "--out", str(args.run_dir), "--seed", str(args.seed), "--truth", str(args.truth)]
+    if not args.full:
+        argv.append("--quick")
+    return p.parse_args(argv)
+
+
+def run_collection(args, progress: Progress) -> Path:
+    """One emulated collection; returns the record folder."""
+    import contextlib
+    import io
+
+    from controller import collect
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = collect.main(collect_args(args))
+    lines = [ln for ln in out.getvalue().splitlines() if ln.strip()]
+    if rc != 0 or not lines:
+        raise RuntimeError(f"the collection did not succeed (exit {rc}); see the messages above")
+    return Path(lines[-1])
+
+
+def main(args) -> int:
+    from controller import calibrate, loop, render, validate
+    from controller.records import RecordError
+
+    if not args.truth.exists():
+        print(f"microscene demo: {args.truth}: truth profile not found", file=sys.stderr)
+        return 2
+    progress = Progress(5)
+    log = progress.say
+    try:
+        progress.step(f"collecting with the emulated devices, truth world {args.truth.stem} "
+                      f"({'full' if args.full else 'quick'} size; the truth world renders first)")
+        record = run_collection(args, progress)
+        log(f"record: {record}")
+        progress.step("rendering the synthetic twin from the record")
+        render.run(record, workers=args.workers or os.cpu_count() or 1, seed=args.seed,
+                   log=lambda m: None)
+        progress.step("calibrating measured and synthetic counts")
+        calibrate.run(record)
+        progress.step("validating: spectra, rank order, GML, GLCM, RX")
+        report = validate.run(record, quick=None if args.full else True, seed=args.seed, log=log)
+        progress.step("closing the loop: residual, attribution, the twin with the effects found")
+        result = loop.run(record, seed=args.seed, log=log)
+        names = ", ".join(e["name"] for e in result["effects"]) or "none"
+        log(f"effects found: {names}; RMS error {result['error_before']['rms']:.4g} -> "
+            f"{result['error_after']['rms']:.4g} W m-2 sr-1 um-1")
+    except KeyboardInterrupt:
+        print("microscene demo: interrupted; the emulators are stopped", file=sys.stderr)
+        return 130
+    except (RuntimeError, RecordError, OSError, ValueError) as e:
+        print(f"microscene demo: {e}", file=sys.stderr)
+        return 1
+    log(f"done in {time.perf_counter() - progress.t0:.0f} s")
+    print(report)
+    return 0

@@ -1,0 +1,124 @@
+"""The emulated truth world: the clean truth agrees with the model, and each injected effect leaves its
+signature where it should (open lines only for stray light, the near field for defocus, a shift along the
+lines for pose lag, a drift between the dark regions)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from controller.collection_config import CollectionConfig
+from controller.config import config_path, load, load_data
+from controller.truth import DEFAULT_EMULATED_TIME
+from sim import atmosphere as atmos
+from sim.instrument import Instrument
+from sim.pose import mount_pose
+from sim.render import RenderContext, SceneWorld, render_lines
+from sim.scene.config import SceneConfig
+from sim.sensor import SensorEffects, apply_psf
+from sim.site import Site
+from sim.truth_profile import TruthProfile
+from sim.truth_world import TruthSpec, TruthWorld
+
+A0 = 40.0  # turntable angle of the first line [deg]: the shed and the panels
+
+
+def profile(*effects) -> TruthProfile:
+    return load_data({"name": "t", "effects": [dict(e) for e in effects]}, TruthProfile)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    coll = load(config_path("collection", "hourly.toml"), CollectionConfig)
+    site = load(config_path("site", "microscene.toml"), Site)
+    base = load(config_path("sensors", "misi.toml"), Instrument)
+    inst = base.scaled(pixels_per_line=24, lines_per_scan=32, sweep_deg=6.0, scan_angle_start_deg=-26.0, dark_lines=4)
+    spec = TruthSpec(instrument=inst, site=site, mount=coll.mount.mount(site),
+                     scene=load(config_path("scenes", "microscene.toml"), SceneConfig), profile=profile(),
+                     atmosphere=atmos.Atmosphere(pressure_hpa=1000.0, temperature_c=20.0, relative_humidity_pct=50.0),
+                     time_utc=np.datetime64(DEFAULT_EMULATED_TIME.replace(tzinfo=None), "us"),
+                     angle_range_deg=(A0, A0 + 6.0), seed=5)
+    return spec, TruthWorld(spec)
+
+
+def angles(inst, n):
+    return A0 + (np.arange(n) + 0.5) * inst.ifov_deg
+
+
+def test_clean_truth_agrees_with_the_model(setup):
+    """Model (3x3 stratified sub-samples, the render's PSF) against the truth (4x4 regular, PSF over true
+    neighbours) on the same lines: they differ by sub-pixel sampling only."""
+    spec, world = setup
+    inst = spec.instrument
+    a = angles(inst, inst.lines_per_scan)
+    poses = tuple(mount_pose(float(x), spec.mount) for x in a)
+    ctx = RenderContext(instrument=inst, site=spec.site, mount=spec.mount, poses=poses,
+                        times_utc=np.full(len(a), spec.time_utc), shutter_closed=np.zeros(len(a), bool),
+                        atmosphere=spec.atmosphere, world=SceneWorld(spec.scene), seed=1,
+                        effects=SensorEffects(noise=False))
+    model = apply_psf(render_lines(ctx, range(len(a)))["radiance"].astype(float), inst.psf_sigma_x_px,
+                      inst.psf_sigma_y_px, 7)
+    truth = np.stack([world.radiance_line(x) for x in a])
+    inner = (slice(3, -3), slice(3, -3))
+    m, t = model[inner], truth[inner]
+    rel = np.abs(m - t).mean(axis=(0, 1)) / t.mean(axis=(0, 1))
+    assert t.mean() > 1.0                      # a lit scene, not a dark one
+    assert np.median(rel) < 0.03, rel           # per-band mean absolute difference under 3 %
+    assert abs(m.mean() / t.mean() - 1) < 0.01  # no overall bias
+
+
+def test_stray_light_only_while_the_shutter_is_open(setup):
+    spec, clean = setup
+    sl = TruthWorld(replace(spec, profile=profile({"name": "stray_light", "params": {"counts": 7.0}})),
+                    panorama=clean.fine_panorama)
+    for i, x in ((10, A0 + 2.0), (20, A0 + 3.0)):
+        d_open = sl.line(i, x, True).astype(float) - clean.line(i, x, True)
+        d_dark = sl.line(i, x, False).astype(float) - clean.line(i, x, False)
+        assert abs(d_open.mean() - 7.0) < 0.05 and np.abs(d_open - 7.0).max() <= 1.0
+        assert np.all(d_dark == 0)
+
+
+def test_pose_lag_images_the_angle_reached_later(setup):
+    spec, clean = setup
+    lag = TruthWorld(replace(spec, profile=profile({"name": "pose_lag", "params": {"dt_s": 0.1}})),
+                     panorama=clean.fine_panorama)
+    shift = 0.1 * spec.instrument.angular_velocity_deg_s
+    np.testing.assert_allclose(lag.radiance_line(A0 + 2.0), clean.radiance_line(A0 + 2.0 + shift), rtol=1e-12)
+    assert not np.allclose(lag.radiance_line(A0 + 2.0), clean.radiance_line(A0 + 2.0), rtol=1e-3)
+
+
+def test_dark_drift_between_the_dark_regions(setup):
+    spec, clean = setup
+    inst = spec.instrument
+    dd = TruthWorld(replace(spec, profile=profile({"name": "dark_drift", "params": {"start": 0.0, "end": 12.0}})),
+                    panorama=clean.fine_panorama)
+    c0, c1 = dd.dark_centres
+    assert (c0, c1) == ((inst.dark_lines_start - 1) / 2, inst.dark_lines_start + inst.lines_per_scan
+                        + (inst.dark_lines_end - 1) / 2)
+    for i, want in ((int(c0), 12.0 * (int(c0) - c0) / (c1 - c0)), (int(round(c1)), 12.0 * (round(c1) - c0) / (c1 - c0))):
+        d = dd.line(i, A0, False).astype(float) - clean.line(i, A0, False)
+        assert abs(d.mean() - want) < 0.1
+
+
+def test_defocus_blurs_the_near_field_only(setup):
+    spec, clean = setup
+    df = TruthWorld(replace(spec, profile=profile({"name": "defocus", "params": {"sigma_px": 2.0, "onset": 0.5}})),
+                    panorama=clean.fine_panorama)
+    x = A0 + 3.0
+    a, b = clean.radiance_line(x), df.radiance_line(x)
+    s = spec.instrument.pixels_per_line
+    # far field: untouched (but for the longer truncation of the same Gaussian taps, < 1e-4)
+    np.testing.assert_allclose(b[: s // 2 - 4], a[: s // 2 - 4], rtol=1e-4)
+
+    def roughness(img):
+        return np.abs(np.diff(img, axis=0)).mean()
+
+    assert roughness(b[-6:]) < 0.8 * roughness(a[-6:])                       # near field: smoother
+
+
+def test_specular_is_refused_with_its_reason(setup):
+    spec, _ = setup
+    with pytest.raises(ValueError, match="does not inject 'specular'"):
+        replace(spec, profile=profile({"name": "specular", "params": {"amplitude": 5.0}}))
