@@ -324,11 +324,12 @@ def emulated_start(args) -> dt.datetime | None:
 
 
 def fair_weather(cfgs):
-    """Emulator configs whose weather never rains: quick runs are tests and demos of the pipeline,
-    which a rain shower in the emulated weather would suspend for up to the misfire grace."""
+    """Emulator configs whose weather never rains and whose sky is clear: quick runs are tests and demos of
+    the pipeline, which a rain shower would suspend for up to the misfire grace, and whose truth world is lit
+    by one irradiance over its short scan (passing clouds would make the pyranometer disagree with it)."""
     w = cfgs.weather
     return dataclasses.replace(cfgs, weather=dataclasses.replace(
-        w, emulator=dataclasses.replace(w.emulator, rain_events_per_day=0.0)))
+        w, emulator=dataclasses.replace(w.emulator, rain_events_per_day=0.0, cloudiness=0.0)))
 
 
 def device_configs():

@@ -31,6 +31,8 @@ def add_arguments(p) -> None:
     p.add_argument("--run-dir", type=Path, default=Path("runs"), help="where records go (default: runs/)")
     p.add_argument("--seed", type=int, default=0, help="seed of the emulators, the noise and the loop")
     p.add_argument("--workers", type=int, default=None, help="render worker processes (default: the CPU count)")
+    p.add_argument("--config", type=Path, default=config_path("collection", "hourly.toml"),
+                   help="collection config (its [quick] table sizes the quick demo)")
 
 
 class Progress:
@@ -52,7 +54,8 @@ def collect_args(args) -> argparse.Namespace:
 
     p = argparse.ArgumentParser()
     collect_arguments(p)
-    argv = ["--emulated", "--out", str(args.run_dir), "--seed", str(args.seed), "--truth", str(args.truth)]
+    argv = ["--emulated", "--out", str(args.run_dir), "--seed", str(args.seed), "--truth", str(args.truth),
+            "--config", str(args.config)]
     if not args.full:
         argv.append("--quick")
     return p.parse_args(argv)

@@ -17,11 +17,12 @@ may come). After ``lines_per_scan`` open lines the shutter closes, the end dark
 lines are taken while the table runs on, then the table stops and parks. The
 shutter state of a line is the one the spectrometer reports with it.
 
-Line stamps. Time: the spectrometer's clock, mapped to the host's monotonic
-clock by the first frame's arrival, and the monotonic clock to UTC once per run
-(:class:`RunClock`); line intervals are as exact as the device clock, the UTC
-stamps carry one constant offset (the first frame's transfer latency, well
-under a millisecond on 127.0.0.1, plus the host clock's UTC error). Angle:
+Line stamps. Time: the spectrometer's clock, whose zero (START) is mapped to
+the middle of the START command's round trip on the host's monotonic clock
+(corrected by causality if a frame arrives earlier than that allows), and the
+monotonic clock to UTC once per run (:class:`RunClock`); line intervals are as
+exact as the device clock, the stamps carry one constant offset of at most half
+the START round trip (~0.2 ms on 127.0.0.1) plus the host clock's UTC error. Angle:
 linear interpolation in time between encoder readings polled during the flight
 (Zaber ``get encoder.pos`` where the stage has an encoder, each reading stamped
 at the midpoint of its request and reply). At constant velocity ``v`` the
@@ -173,7 +174,9 @@ class Acquisition:
 
     def _take(self, frame: LineFrame) -> None:
         arrival = time.monotonic()
-        if self._offset is None:
+        # Causality: a line cannot arrive before it was exposed; a START reply slower than a frame's
+        # transfer leaves the offset late, and the first such frame corrects it.
+        if self._offset is None or arrival - frame.device_time_s < self._offset:
             self._offset = arrival - frame.device_time_s
         self.arrival_mono.append(arrival)
         if self._last_index is not None and frame.index != self._last_index + 1:
@@ -190,7 +193,12 @@ class Acquisition:
         encoder = asyncio.ensure_future(self._poll_encoder(tt))
         try:
             await spec.arm(timeout=ctx.timeout)
+            # The device clock starts at START: map its zero to the middle of the START round trip
+            # (error <= RTT/2, ~0.2 ms on 127.0.0.1), not to the first frame's arrival, which is late by
+            # the first line's readout and transfer and would shift every line's angle by that much.
+            t_send = time.monotonic()
             await spec.start(timeout=ctx.timeout)
+            self._offset = (t_send + time.monotonic()) / 2
             while not self._finished():
                 try:
                     async for frame in spec.frames(timeout=ctx.timeout):

@@ -60,20 +60,31 @@ def met_means(rec: Record) -> dict:
     return out
 
 
-def atmosphere_of(rec: Record, site, sun_zenith_deg: float, dayofyear: int) -> atmos.Atmosphere:
-    """The atmosphere of the hour: pressure, temperature, humidity from ``met.csv`` (standard values where the
-    log has none); the aerosol turbidity estimated from the measured global radiation when the sun is high enough."""
-    m = met_means(rec)
-    p = m["pressure"] if m["pressure"] is not None else 1013.25 * (1 - 2.25577e-5 * site.elevation_m) ** 5.25588
-    atm = atmos.Atmosphere(pressure_hpa=p, temperature_c=m["outTemp"] if m["outTemp"] is not None else 15.0,
-                           relative_humidity_pct=m["outHumidity"] if m["outHumidity"] is not None else 50.0)
-    if m["radiation"] is not None and m["radiation"] > 20 and sun_zenith_deg < 80:
+def atmosphere_from_weather(*, pressure_hpa: float | None, temperature_c: float | None, humidity_pct: float | None,
+                            radiation_wm2: float | None, site, when: dt.datetime) -> atmos.Atmosphere:
+    """The atmosphere of an hour from its weather (METRICWX): pressure, temperature and humidity (standard
+    values where missing), the aerosol turbidity estimated from the measured global radiation when the sun
+    is high enough for it to say something (else SPECTRL2's default)."""
+    from sim.sun import solar_position_at_site
+
+    p = pressure_hpa if pressure_hpa is not None else 1013.25 * (1 - 2.25577e-5 * site.elevation_m) ** 5.25588
+    atm = atmos.Atmosphere(pressure_hpa=p, temperature_c=15.0 if temperature_c is None else temperature_c,
+                           relative_humidity_pct=50.0 if humidity_pct is None else max(1.0, humidity_pct))
+    zen = float(solar_position_at_site(when, site).zenith_deg)
+    if radiation_wm2 is not None and radiation_wm2 > 20 and zen < 80:
         try:
-            atm = replace(atm, aerosol_turbidity_500nm=atmos.estimate_turbidity_500nm(m["radiation"], atm,
-                                                                                      sun_zenith_deg, dayofyear))
+            atm = replace(atm, aerosol_turbidity_500nm=atmos.estimate_turbidity_500nm(
+                radiation_wm2, atm, zen, when.timetuple().tm_yday))
         except ValueError:
             pass  # keep the default turbidity: the measurement does not constrain it
     return atm
+
+
+def atmosphere_of(rec: Record, site, when: dt.datetime) -> atmos.Atmosphere:
+    """The atmosphere of a record: the means of its weather log over the collection."""
+    m = met_means(rec)
+    return atmosphere_from_weather(pressure_hpa=m["pressure"], temperature_c=m["outTemp"], humidity_pct=m["outHumidity"],
+                                   radiation_wm2=m["radiation"], site=site, when=when)
 
 
 def utc64(times: list[dt.datetime]) -> np.ndarray:
@@ -89,8 +100,6 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
                   sky_rays: int = 16) -> RenderContext:
     """The model's render context for a record: its poses, times, shutter, weather; the measured dark lines'
     bias (start region) and band covariance, as the thesis took them (sec. 2.2.1.1, 3.2.7)."""
-    from sim.sun import solar_position_at_site
-
     inst, site, mount = instrument_of(rec), site_of(rec), mount_of(rec)
     poses = tuple(Pose(*map(float, row[1:])) for row in rec.profile)
     times = utc64(rec.utc)
@@ -98,9 +107,7 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
     open_ = np.flatnonzero(~closed)
     if not len(open_) or not closed.any():
         raise RecordError(rec.path / "lines.csv", "needs both open-shutter and dark lines to render a twin")
-    mid = rec.utc[int(open_[len(open_) // 2])]
-    sp = solar_position_at_site(mid, site)
-    atm = atmosphere_of(rec, site, float(sp.zenith_deg), mid.timetuple().tm_yday)
+    atm = atmosphere_of(rec, site, rec.utc[int(open_[len(open_) // 2])])
     raw = rec.cube
     start_dark = np.flatnonzero(closed[: open_[0]])
     end_dark = open_[-1] + 1 + np.flatnonzero(closed[open_[-1] + 1:])

@@ -31,13 +31,17 @@ def load_profile(path: Path | str) -> TruthProfile:
     return load(Path(path), TruthProfile)
 
 
-def weather_atmosphere(device_configs, seed: int, when_utc_s: float) -> atmos.Atmosphere:
-    """The emulated station's air at ``when_utc_s``: the same model and seed as the weather emulator."""
+def weather_atmosphere(device_configs, seed: int, when: dt.datetime, site: Site) -> atmos.Atmosphere:
+    """The air of the emulated world at ``when``: the weather emulator's own model (same config and seed),
+    with the turbidity that makes the station's pyranometer reading consistent with it, as the model will
+    estimate it from the weather log."""
+    from controller.render import atmosphere_from_weather
     from drivers.emulators.weather_model import WeatherModel
 
-    m = WeatherModel(device_configs.weather.emulator, seed, when_utc_s)
-    return atmos.Atmosphere(pressure_hpa=m.pressure(when_utc_s), temperature_c=m.temperature(when_utc_s),
-                            relative_humidity_pct=max(1.0, m.humidity(when_utc_s)))
+    t = when.timestamp()
+    m = WeatherModel(device_configs.weather.emulator, seed, t)
+    return atmosphere_from_weather(pressure_hpa=m.pressure(t), temperature_c=m.temperature(t),
+                                   humidity_pct=m.humidity(t), radiation_wm2=m.radiation(t), site=site, when=when)
 
 
 def truth_spec(truth: Path | str, *, instrument: Instrument, collection: CollectionConfig, quick: bool,
@@ -48,7 +52,7 @@ def truth_spec(truth: Path | str, *, instrument: Instrument, collection: Collect
     # Everything the table passes while the shutter is open, with a degree to spare either side.
     lo, hi = start - 1.0, start + instrument.sweep_deg + 1.0
     return TruthSpec(instrument=instrument, site=site, mount=collection.mount.mount(site), scene=scene,
-                     profile=load_profile(truth), atmosphere=weather_atmosphere(device_configs, seed, when.timestamp()),
+                     profile=load_profile(truth), atmosphere=weather_atmosphere(device_configs, seed, when, site),
                      time_utc=np.datetime64(when.astimezone(dt.timezone.utc).replace(tzinfo=None), "us"),
                      angle_range_deg=(lo, hi), seed=seed)
 

@@ -287,7 +287,7 @@ def _bounded_step(A: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) 
     L = np.linalg.cholesky(a)
     y = -np.linalg.solve(L, g / scale)
     res = optimize.lsq_linear(L.T, y, bounds=(lo * scale, hi * scale), method="bvls")
-    return res.x / scale
+    return np.clip(res.x / scale, lo, hi)
 
 
 def _gauss_newton(fun, x0, lo, hi, *, affine: bool, max_iter: int = 8, r0=None):
@@ -313,13 +313,13 @@ def _gauss_newton(fun, x0, lo, hi, *, affine: bool, max_iter: int = 8, r0=None):
         A, g = J.T @ J, J.T @ r
         if affine:
             d = _bounded_step(A, g, lo - x, hi - x)
-            return x + d, r + J @ d, J
+            return np.clip(x + d, lo, hi), r + J @ d, J
         damping, moved = 0.0, False
         for _ in range(6):
             d = _bounded_step(A + damping * np.diag(np.diag(A)), g, lo - x, hi - x)
             if -(2.0 * g @ d + d @ A @ d) < tol:
                 break  # the model promises nothing worth an evaluation: converged
-            rn = fun(x + d)
+            rn = fun(np.clip(x + d, lo, hi))
             fn = float(rn @ rn)
             if fn < f:
                 moved = True
@@ -327,7 +327,7 @@ def _gauss_newton(fun, x0, lo, hi, *, affine: bool, max_iter: int = 8, r0=None):
             damping = 1e-2 if damping == 0 else 10.0 * damping
         if not moved:
             break
-        x, r, gain, f = x + d, rn, f - fn, fn
+        x, r, gain, f = np.clip(x + d, lo, hi), rn, f - fn, fn
         if gain < tol:
             break
     return x, r, J
@@ -598,19 +598,34 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
         delta_bic = delta_ssr / phi - (bands + 3) * math.log(n_all) - per_pixel * int((cover > 0).sum())
         if delta_bic <= bic_threshold:
             continue
-        patch = np.zeros(m.shape)
-        patch[region] = cover[:, None] * d
         member = np.zeros(valid.shape, bool)
         member[region] = cover > 0
         ls, ss = np.nonzero(member)
         wt = cover[cover > 0]
-        bias = ctx.bias_cube(m.shape[0])[ls, 0].mean(axis=0) if ctx.bias.ndim == 2 else ctx.bias
-        out.append({"mask": member, "patch": patch, "kind": kind, "counts": spec, "delta_bic": delta_bic,
-                    "spectrum": (ctx.gain * (spec - bias) if kind == "occluding" else ctx.gain * spec),
+        out.append({"mask": member, "region": region, "cover": cover, "kind": kind, "delta_bic": delta_bic,
                     "line": float((ls * wt).sum() / wt.sum()), "sample": float((ss * wt).sum() / wt.sum()),
                     "area_px": float(wt.sum()),
                     "lines": [int(ls.min()), int(ls.max())], "samples": [int(ss.min()), int(ss.max())]})
     return out
+
+
+def _blob_fill(blob: dict, m: np.ndarray, model: np.ndarray, signal: np.ndarray, ctx: Context) -> dict:
+    """The blob's spectrum and its patch on the model, on these cubes' bands (the coverage found stays)."""
+    region, cover = blob["region"], blob["cover"]
+    c = cover[:, None]
+    c2 = float((cover * cover).sum())
+    if blob["kind"] == "occluding":  # pixel = (1 - c) model + c o
+        spec = (c * (m[region] - (model[region] - signal[region]) - (1 - c) * signal[region])).sum(axis=0) / c2
+        d = spec - signal[region]
+    else:  # pixel = model + c a
+        spec = (c * (m[region] - model[region])).sum(axis=0) / c2
+        d = np.broadcast_to(spec, (int(region.sum()), m.shape[2]))
+    patch = np.zeros(m.shape)
+    patch[region] = c * d
+    ls = np.nonzero(blob["mask"])[0]
+    bias = ctx.bias_cube(m.shape[0])[ls, 0].mean(axis=0) if ctx.bias.ndim == 2 else ctx.bias
+    spectrum = ctx.gain * (spec - bias) if blob["kind"] == "occluding" else ctx.gain * spec
+    return {"patch": patch, "counts": spec, "spectrum": spectrum}
 
 
 def _noise_test(prob: _Problem, measured, ctx, bic_threshold) -> dict | None:
@@ -771,14 +786,14 @@ def _effect_entry(fit: _Fit, ctx: Context) -> dict:
     spec = EFFECTS[fit.cand.name]
     spectral = [k for k in spec.params if f"{k}_p1" in spec.params]
     if spectral:
-        entry["per_band"] = {k: spectral_values(params, k, ctx.wavelength_nm).tolist() for k in spectral}
+        entry["per_band"] = {k: spectral_values(params, k, ctx.wavelength_nm, ctx.span_nm).tolist() for k in spectral}
     return entry
 
 
 def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL, rerender=None, seed: int = 0,
               synthetic_noise=None, valid=None, bic_threshold: float = 10.0, min_chi2_gain: float = 0.002,
               max_effects: int = 6, rerender_step: dict | None = None,
-              stop_at_noise: bool = True) -> AttributionResult:
+              stop_at_noise: bool = True, bands=None, edge_lines: int = 0) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
     ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
@@ -791,28 +806,48 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     ``min_chi2_gain``: an effect must lower chi2/dof by at least this much.
     ``stop_at_noise``: stop as soon as chi2/dof is within 3 sigma of 1 (off:
     every candidate is fitted and must fail BIC / held-out blocks on its own).
+    ``bands``: the bands to fit on (indices or a boolean mask, e.g. the good-band
+    list; default all); the effects found are applied to every band of
+    ``model_counts_after``. ``edge_lines``: open lines at each end of the open
+    block left out of the fit (where the model's treatment of the shutter edge
+    is an approximation, not an effect).
     """
-    m = np.asarray(measured_counts, np.float64)
-    s = np.asarray(synthetic_counts, np.float64)
-    if m.shape != s.shape or m.ndim != 3:
-        raise ValueError(f"measured {m.shape} and synthetic {s.shape} must be the same (lines, samples, bands)")
+    m_full = np.asarray(measured_counts, np.float64)
+    s_full = np.asarray(synthetic_counts, np.float64)
+    noise_full = None if synthetic_noise is None else np.asarray(synthetic_noise, np.float64)
+    if m_full.shape != s_full.shape or m_full.ndim != 3:
+        raise ValueError(f"measured {m_full.shape} and synthetic {s_full.shape} must be the same "
+                         f"(lines, samples, bands)")
+    if noise_full is not None and noise_full.shape != m_full.shape:
+        raise ValueError(f"synthetic_noise: shape {noise_full.shape} is not the cubes' {m_full.shape}")
+    fit_bands = np.arange(m_full.shape[2]) if bands is None else (
+        np.flatnonzero(bands) if np.asarray(bands).dtype == bool else np.asarray(bands, int))
+    if len(fit_bands) < 2:
+        raise ValueError(f"bands: {len(fit_bands)} band(s) to fit on; need at least 2")
     unknown = [c for c in candidates if c not in EFFECTS]
     if unknown:
         raise ValueError(f"candidates: {unknown[0]!r} is not one of {', '.join(EFFECTS)}")
     closed = ctx.shutter_closed
-    if closed.shape != (m.shape[0],):
-        raise ValueError(f"ctx.shutter_closed: {closed.shape} for {m.shape[0]} lines")
+    if closed.shape != (m_full.shape[0],):
+        raise ValueError(f"ctx.shutter_closed: {closed.shape} for {m_full.shape[0]} lines")
+    m, s = m_full[:, :, fit_bands], s_full[:, :, fit_bands]
+    synthetic_noise = None if noise_full is None else noise_full[:, :, fit_bands]
     valid = np.ones(m.shape[:2], bool) if valid is None else np.asarray(valid, bool)
     valid = valid & np.isfinite(m).all(axis=2) & np.isfinite(s).all(axis=2)
     sl = ctx.open_lines
+    if edge_lines > 0:
+        valid[sl.start:sl.start + edge_lines] = False
+        valid[max(sl.stop - edge_lines, sl.start):sl.stop] = False
     coreg = coregister(m[sl], s[sl])
-    diagnostics = {"coregistration": coreg}
+    diagnostics = {"coregistration": coreg, "fit_bands": fit_bands.tolist(), "edge_lines": int(edge_lines)}
 
     linear_checks = {}
     if rerender is not None and "sun_azimuth" in candidates:
         step = (rerender_step or {}).get("sun_azimuth", 2.0)
         ctx = dataclasses.replace(ctx, linearisation={**ctx.linearisation,
                                                       "sun_azimuth": linearise("sun_azimuth", rerender, step)})
+    ctx_full = ctx
+    ctx = ctx_full.select_bands(fit_bands)
     prob = _Problem(m, s, ctx, synthetic_noise, seed)
     bands = m.shape[2]
     cands = _candidates(candidates, ctx, valid, coreg["line_shift_px"])
@@ -843,26 +878,35 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
             table += t
 
     chain = [f.pair for f in fits]
-    model_after = prob.model(chain)
-    model_after_base = model_after.copy()
+    base_full = s_full - noise_full if noise_full is not None else s_full
+    model_full = apply_all(chain, base_full, ctx_full)
+    if noise_full is not None:
+        model_full += noise_full
+    patch_full = np.zeros(m_full.shape)
+    fills = []
     for b in blobs:
-        model_after += b["patch"]
+        fill = _blob_fill(b, m_full, model_full, model_full - noise_full if noise_full is not None else model_full,
+                          ctx_full)
+        patch_full += fill["patch"]
+        fills.append(fill)
+    model_after_full = model_full + patch_full
+    model_after = model_after_full[:, :, fit_bands]
     w_after = prob.white(m - model_after)
     ssr_after = float((w_after[valid] ** 2).sum()) + prob.correction(chain, valid)[0]
     k_total = sum(len(f.x) for f in fits) + len(blobs) * (bands + 3)
     chi2_after = ssr_after / max(n_all - k_total, 1)
 
-    effects = [_effect_entry(f, ctx) for f in fits]
-    for b in blobs:
+    effects = [_effect_entry(f, ctx_full) for f in fits]
+    for b, fill in zip(blobs, fills):
         effects.append({"name": "missing_object",
                         "params": {"line": b["line"], "sample": b["sample"], "area_px": b["area_px"],
                                    "radius_px": math.sqrt(b["area_px"] / math.pi)},
                         "ci": {"line": [float(b["lines"][0]), float(b["lines"][1])],
                                "sample": [float(b["samples"][0]), float(b["samples"][1])]},
                         "delta_bic": b["delta_bic"], "kind": b["kind"],
-                        "spectrum_radiance": b["spectrum"].tolist(),
-                        "contrast_counts": (b["counts"] - model_after_base[b["mask"]].mean(axis=0)).tolist()
-                        if b["kind"] == "occluding" else b["counts"].tolist()})
+                        "spectrum_radiance": fill["spectrum"].tolist(),
+                        "contrast_counts": (fill["counts"] - model_full[b["mask"]].mean(axis=0)).tolist()
+                        if b["kind"] == "occluding" else fill["counts"].tolist()})
     if "noise" in candidates:
         nt = _noise_test(prob, m, ctx, bic_threshold)
         diagnostics["noise_test"] = nt
@@ -897,5 +941,5 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
         "blobs_masked_px": int((valid & ~used).sum()),
     })
     return AttributionResult(effects=_jsonable(effects), unexplained=_jsonable(unexplained),
-                             model_counts_after=model_after, chi2_dof_before=float(chi2_before),
+                             model_counts_after=model_after_full, chi2_dof_before=float(chi2_before),
                              chi2_dof_after=float(chi2_after), diagnostics=_jsonable(diagnostics))
