@@ -183,6 +183,7 @@ def mitsuba(ctx: RenderContext, lines: np.ndarray) -> dict:
 def main():
     ctx = full_context()
     inst = ctx.instrument
+    load_before = os.getloadavg()[0]
     open_lines = int((~ctx.shutter_closed).sum())
     # Ours first, from a bare parent process (its peak memory is ours alone); then the ray count and Mitsuba.
     ours_fig = ours(ctx)
@@ -196,6 +197,8 @@ def main():
     print(f"lines={inst.lines_per_scan} samples={inst.pixels_per_line} bands={inst.bands} "
           f"dark_lines={inst.dark_lines_start + inst.dark_lines_end} oversampling={ctx.oversampling} "
           f"sky_rays={ctx.sky_rays} workers={WORKERS}")
+    # The machine is shared: the 1-minute load average before and after says how much of it we had.
+    print(f"load_avg_before={load_before:.2f} load_avg_after={os.getloadavg()[0]:.2f} cores={os.cpu_count()}")
     print(f"render_s={ours_fig['render_s']:.1f}")
     print(f"counts_s={ours_fig['counts_s']:.1f}")
     print(f"primary_hit_fraction={hit_frac:.3f}")

@@ -81,6 +81,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     from sim.calibrate import calibrate
     from sim.sensor import line_noise
     from validation.attribution import ALL, attribute
+    from controller.validate import as_image
     from validation.pipeline import validate_pair
 
     t0 = time.perf_counter()
@@ -129,8 +130,9 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     metrics_before = json.loads((record / "validation" / "metrics.json").read_text())
     log("loop: re-running the validation metrics on the twin with the fitted effects")
     quick = rec.cube.shape[1] * rec.lines < 400_000
-    metrics_after, _ = validate_pair(meas_rad[open_], after_rad[open_], np.asarray(inst.band_center_nm), bbl,
-                                     material[open_], dict(enumerate(names)), quick=quick, seed=seed)
+    metrics_after, _ = validate_pair(as_image(meas_rad[open_]), as_image(after_rad[open_]),
+                                     np.asarray(inst.band_center_nm), bbl, as_image(material[open_]),
+                                     dict(enumerate(names)), quick=quick, seed=seed)
     summary = result.to_dict()
     loop = {"effects": summary["effects"], "unexplained": summary["unexplained"],
             "error_before": err_before, "error_after": err_after,

@@ -36,9 +36,15 @@ def ensure_products(record: Path, log=print) -> None:
         calibrate.run(record)
 
 
+def as_image(cube: np.ndarray) -> np.ndarray:
+    """A record's ``(lines, samples, ...)`` array as the panorama a person looks at: rows are samples
+    (sample 0, the highest, on top), columns are lines (azimuth), as MISI's images are shown."""
+    return np.swapaxes(cube, 0, 1)
+
+
 def load_pair(record: Path):
-    """Calibrated measured and synthetic radiance of the open-shutter lines (the scene), their bands,
-    good bands, and the twin's material image."""
+    """Calibrated measured and synthetic radiance of the open-shutter lines (the scene) as images
+    (:func:`as_image`), their bands, good bands, and the twin's material image."""
     from controller.records import read_record
 
     open_ = ~read_record(record).shutter_closed
@@ -47,7 +53,8 @@ def load_pair(record: Path):
     meta = envi.parse_header(record / "calibrated.hdr")
     material = np.asarray(envi.open_cube(record / "sim" / "material.hdr"))[:, :, 0].astype(np.int32)[open_]
     names = {int(k): v for k, v in json.loads((record / "sim" / "truth.json").read_text())["materials"].items()}
-    return measured, synthetic, np.asarray(meta["wavelength"]), np.asarray(meta["bbl"]) > 0, material, names
+    return (as_image(measured), as_image(synthetic), np.asarray(meta["wavelength"]), np.asarray(meta["bbl"]) > 0,
+            as_image(material), names)
 
 
 def write_report(record: Path, metrics: dict, figures: dict, sections=()) -> Path:
