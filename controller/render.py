@@ -126,13 +126,19 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
 
 def _chunks(ctx: RenderContext, workers: int, chunk_lines: int | None) -> list[list[int]]:
     open_ = np.flatnonzero(~np.asarray(ctx.shutter_closed, bool))
-    n = chunk_lines or max(4, int(np.ceil(len(open_) / (4 * max(workers, 1)))))
+    # Small chunks keep both workers busy to the end and results streaming to disk (25 lines measured
+    # ~30 % faster than 4 chunks a worker on the full panorama); a chunk is still worth shipping.
+    n = chunk_lines or int(np.clip(np.ceil(len(open_) / (8 * max(workers, 1))), 4, 25))
     return [open_[i:i + n].tolist() for i in range(0, len(open_), n)]
 
 
 def _client(workers: int, scheduler: str | None):
+    import dask
     from dask.distributed import Client, LocalCluster
 
+    # distributed gives its workers MALLOC_TRIM_THRESHOLD_=65536, which returns memory to the system after
+    # every line's temporaries (~20 % of a line's time in system calls); keep large blocks mapped instead.
+    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 1 << 30})
     if scheduler:
         return Client(scheduler, timeout="30s"), None
     # The scheduler serves its health/metrics routes even without a dashboard: a free loopback port, not 8787.

@@ -174,7 +174,11 @@ def correlated_noise(shape, covariance: np.ndarray, rng: np.random.Generator) ->
     that order and rotated back (inverse PC rotation). Units are the
     covariance's (counts^2 gives counts).
     """
-    w, v = principal_components(covariance)
+    return _rotated_noise(shape, principal_components(covariance), rng)
+
+
+def _rotated_noise(shape, pcs_of_covariance, rng: np.random.Generator) -> np.ndarray:
+    w, v = pcs_of_covariance
     shape = tuple(shape)
     if shape[-1] != len(w):
         raise ValueError(f"shape: last axis {shape[-1]} is not the covariance's {len(w)} bands")
@@ -210,7 +214,8 @@ def covariance_from_dark(dark) -> np.ndarray:
 def line_noise(line_indices, samples: int, covariance: np.ndarray, seed: int) -> np.ndarray:
     """Correlated noise ``(len(line_indices), samples, bands)`` drawn line by line from ``line_rng``."""
     bands = np.shape(covariance)[0]
-    return np.stack([correlated_noise((samples, bands), covariance, line_rng(seed, STREAM_NOISE, i))
+    pcs = principal_components(covariance)  # once for all lines: the same rotation as correlated_noise's
+    return np.stack([_rotated_noise((samples, bands), pcs, line_rng(seed, STREAM_NOISE, i))
                      for i in np.atleast_1d(line_indices)]).reshape(-1, samples, bands)
 
 

@@ -152,10 +152,12 @@ async def test_weather_over_the_limit_suspends_with_the_hardware_safe_and_resume
     await ctl.start()
     try:
         async def clear():
-            await wait_for(lambda: ctl.engine.suspended_by is not None)
-            await wait_for(lambda: any(e["kind"] == "safe" for e in ctl.events if e["seq"] > 3))
-            assert await ctl.devices.shutter.is_open() is False
-            wind.limit = 100.0
+            try:
+                await wait_for(lambda: ctl.engine.suspended_by is not None)
+                await wait_for(lambda: any(e["kind"] == "safe" for e in ctl.events if e["seq"] > 3))
+                assert await ctl.devices.shutter.is_open() is False
+            finally:
+                wind.limit = 100.0  # whatever happened, let the collection go on: a failure, not a hang
 
         c = asyncio.ensure_future(clear())
         folder, out = await ctl.collect()
