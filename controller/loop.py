@@ -29,6 +29,10 @@ from controller import envi
 from controller.records import RecordError, read_record
 
 
+#: Open lines at each end of the open block left out of the attribution fit (the PSF's half width).
+EDGE_LINES = 3
+
+
 def add_arguments(p) -> None:
     p.add_argument("record", help="the record folder")
     p.add_argument("--json", action="store_true", help="print loop.json on stdout")
@@ -111,8 +115,11 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
             render.run(record, ctx=replace(model_ctx, site=site), out_name=out.name, log=None)
             return np.asarray(envi.open_cube(out / "raw.hdr"), np.float64)
     log(f"loop: attributing the residual ({len(candidates)} candidate effects)")
+    # Fitted on the good bands (the bad ones carry no trustworthy signal, and cost 40 % of the work);
+    # the open lines next to the shutter edge are left out: there the model mirrors its PSF where the
+    # real optics see scene beyond the edge, an approximation rather than an effect.
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
-                       synthetic_noise=noise)
+                       synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), edge_lines=EDGE_LINES)
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)

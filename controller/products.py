@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
+
 from controller.config import load_data
 from controller.records import Record, RecordError
 from sim.instrument import Instrument
@@ -36,6 +38,11 @@ def instrument_of(rec: Record) -> Instrument:
     if (inst.pixels_per_line, inst.bands) != rec.cube.shape[1:]:
         raise RecordError(rec.path / "raw.hdr", f"cube is {rec.cube.shape[1]} samples x {rec.cube.shape[2]} bands, "
                                                 f"the manifest's instrument {inst.pixels_per_line} x {inst.bands}")
+    wl = rec.wavelength_nm
+    if len(wl) and not np.allclose(wl, inst.band_center_nm, atol=0.01):
+        bad = int(np.argmax(np.abs(wl - np.asarray(inst.band_center_nm)) > 0.01))
+        raise RecordError(rec.path / "raw.hdr", f"band {bad} is at {wl[bad]:g} nm, the manifest's instrument has it "
+                                                f"at {inst.band_center_nm[bad]:g} nm: the band table does not match")
     return inst
 
 

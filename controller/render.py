@@ -112,7 +112,13 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
     start_dark = np.flatnonzero(closed[: open_[0]])
     end_dark = open_[-1] + 1 + np.flatnonzero(closed[open_[-1] + 1:])
     regions = [np.asarray(raw[idx], float) for idx in (start_dark, end_dark) if len(idx) > 1]
-    cov = covariance_from_dark(regions)
+    if not regions:
+        raise RecordError(rec.path / "lines.csv", "no dark region of two lines or more: the twin's bias and noise "
+                                                  "come from the dark lines")
+    try:
+        cov = covariance_from_dark(regions)
+    except ValueError as e:
+        raise RecordError(rec.path / "lines.csv", f"the dark lines cannot give the twin its noise: {e}") from None
     bias = np.asarray(raw[start_dark], float).mean(axis=(0, 1))
     if seed is None:
         seed = int(rec.manifest["start"].get("seed", 0))
@@ -257,7 +263,7 @@ def main(args) -> int:
     try:
         out = run(Path(args.record), workers=args.workers, scheduler=args.scheduler, chunk_lines=args.chunk_lines,
                   seed=args.seed, log=lambda m: print(m, file=sys.stderr, flush=True))
-    except (RecordError, envi.EnviError) as e:
+    except (RecordError, envi.EnviError, ValueError) as e:
         print(f"microscene render: {e}", file=sys.stderr)
         return 1
     print(out / "raw.hdr")

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 from scipy import special
@@ -275,12 +276,22 @@ def _band_shift(x, p, ctx, sl, to_rad, from_rad):
     return from_rad(rad + p["d_lambda_nm"] * np.gradient(rad, ctx.wavelength_nm, axis=2))
 
 
+@lru_cache(maxsize=32)
+def _lag_matrix(n: int, d: float) -> np.ndarray:
+    """``(n, n)`` matrix of the not-a-knot cubic spline through ``n`` line values read at ``i + d``.
+
+    The spline is linear in the data, so its action on a cube is this matrix
+    applied along the lines: one product instead of a spline per call.
+    """
+    return CubicSpline(np.arange(n), np.eye(n), axis=0)(np.clip(np.arange(n) + d, 0, n - 1))
+
+
 def _pose_lag(x, p, ctx, sl):
     d = p["dt_s"] * ctx.line_rate_hz
     if d == 0 or x.shape[0] < 2:
         return x
     n = x.shape[0]
-    return CubicSpline(np.arange(n), x, axis=0)(np.clip(np.arange(n) + d, 0, n - 1))
+    return (_lag_matrix(n, float(d)) @ x.reshape(n, -1)).reshape(x.shape)
 
 
 def _material_scale(x, p, ctx, sl):

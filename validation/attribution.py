@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -660,6 +661,12 @@ def _edge_distance(material: np.ndarray) -> np.ndarray:
 
 def _diagnostics(resid: np.ndarray, w: np.ndarray, prob: _Problem, ctx: Context, valid: np.ndarray) -> dict:
     """chi2/dof of one residual by band, line, sample, shutter state, material, edge distance and range."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)  # lines left out: NaN rows
+        return _diagnostics_of(resid, w, prob, ctx, valid)
+
+
+def _diagnostics_of(resid, w, prob, ctx, valid) -> dict:
     closed = ctx.shutter_closed
     var = np.diag(prob.cov_resid)
     e = np.where(valid[:, :, None], w * w, np.nan)  # whitened squares, mean 1 under noise

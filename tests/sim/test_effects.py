@@ -164,6 +164,52 @@ def test_spectral_values_are_legendre_over_the_band_range():
     assert np.allclose(v, [1 - 2 + 3, 1 - 1.5, 1 + 2 + 3])
 
 
+def test_pose_lag_is_scipys_not_a_knot_spline_read_between_lines():
+    from scipy.interpolate import CubicSpline
+
+    ctx = context()
+    cube = counts(ctx, seed=3)
+    out = apply("pose_lag", {"dt_s": 0.037}, cube, ctx)  # 0.74 line at 20 Hz
+    sl = ctx.open_lines
+    block = cube[sl] - 100.0
+    n = block.shape[0]
+    ref = CubicSpline(np.arange(n), block, axis=0)(np.clip(np.arange(n) + 0.74, 0, n - 1)) + 100.0
+    assert np.allclose(out[sl], ref, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["stray_light", "gain", "dark_drift", "band_shift", "material_scale", "psf"])
+def test_a_context_narrowed_to_some_bands_applies_the_same_effect_there(name):
+    ctx = context()
+    cube = counts(ctx)
+    params = {"stray_light": {"counts": 5.0, "counts_p1": 2.0, "counts_p2": -1.0},
+              "gain": {"error": 0.05, "error_p1": 0.02, "error_p2": 0.01},
+              "dark_drift": {"start": 1.0, "end": 3.0, "end_p1": 1.0, "start_p2": 0.5},
+              "band_shift": {"d_lambda_nm": 2.0}, "material_scale": {"material": "pine_top", "factor": 1.2},
+              "psf": {"sigma_px": 0.8}}[name]
+    keep = np.array([1, 2, 3, 4])  # the end bands dropped: the Legendre variable must keep its span
+    sub = ctx.select_bands(keep)
+    assert sub.span_nm == (500.0, 750.0)
+    full = apply(name, params, cube, ctx)[:, :, keep]
+    part = apply(name, params, cube[:, :, keep], sub)
+    if name == "band_shift":  # the derivative is taken over the bands present: equal where neighbours are
+        full, part = full[:, :, 1:-1], part[:, :, 1:-1]
+    assert np.allclose(full, part)
+
+
+def test_linear_effects_are_affine_in_their_parameters():
+    ctx = context()
+    cube = counts(ctx)
+    for name, spec in EFFECTS.items():
+        if not spec.linear or name == "material_scale":
+            continue
+        keys = list(spec.bounds)
+        lo = {k: spec.bounds[k][0] + 0.1 * (spec.bounds[k][1] - spec.bounds[k][0]) for k in keys}
+        hi = {k: spec.bounds[k][0] + 0.6 * (spec.bounds[k][1] - spec.bounds[k][0]) for k in keys}
+        mid = {k: 0.5 * (lo[k] + hi[k]) for k in keys}
+        a, b, c = (apply(name, p, cube, ctx) for p in (lo, hi, mid))
+        assert np.allclose(c, 0.5 * (a + b)), name
+
+
 @pytest.mark.parametrize("path", sorted(glob.glob("configs/truth/*.toml")))
 def test_every_truth_profile_loads(path):
     profile = load(path, TruthProfile)
