@@ -31,6 +31,15 @@ from controller.records import RecordError, read_record
 
 #: Open lines at each end of the open block left out of the attribution fit (the PSF's half width).
 EDGE_LINES = 3
+#: Statistical significance is not enough at high SNR: the truth and the model differ by their stated
+#: approximations (sub-pixel sampling, the turbidity estimate) at the 0.1-1 % level, which thousands of
+#: pixels make "significant". An effect must explain 2 % of the weighted residual. Localised differences
+#: from sub-pixel geometry (thin trunks, net holes, the truth's regular 4 x 4 grid against the model's
+#: stratified 3 x 3) reach 10-40 % of the local signal on clean truths, so an object is reported missing
+#: only when it differs from the scene it stands in by half the signal; fainter ones stay in the residual
+#: (reported unexplained, with where they live).
+MIN_REL_GAIN = 0.02
+MIN_CONTRAST = 0.50
 
 
 def add_arguments(p) -> None:
@@ -67,6 +76,45 @@ def model_toml(effects: list[dict], record: Path) -> str:
         out.append("params = { " + ", ".join(f"{k} = {float(v):.6g}" for k, v in params.items()) + " }")
         out.append("")
     return "\n".join(out) + "\n"
+
+
+def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np.ndarray, dict]:
+    """Per pixel, the variance [in units of the dark-line noise, per band] that the model's own Monte-Carlo
+    sampling (sub-pixel positions, sky rays) adds to the residual: the attribution weights each pixel by it.
+
+    The dark lines say how noisy the sensor is, but not how the twin's finite sampling differs from the
+    truth's (3 x 3 stratified against 4 x 4 regular sub-samples at high-contrast edges). A second render with
+    other draws measures it: ``d = R1 - R2`` has twice one render's sampling variance, and the truth adds
+    about 9/16 of it again, so the residual carries ``(1 + 9/16) / 2 d^2`` beyond the noise."""
+    import dataclasses
+    import os
+    import shutil
+
+    from controller import render
+    from sim.sensor import apply_psf
+
+    inst = model_ctx.instrument
+    tmp = record / ".loop-resample"
+    shutil.rmtree(tmp, ignore_errors=True)
+    log("loop: re-rendering the twin with other sampling draws, to know the model's sampling noise")
+    render.render_to(tmp, dataclasses.replace(model_ctx, seed=model_ctx.seed + 100_003), workers=os.cpu_count() or 1)
+    r1 = np.asarray(envi.open_cube(record / "sim" / "radiance.hdr"), np.float64)
+    r2 = np.asarray(envi.open_cube(tmp / "radiance.hdr"), np.float64)
+    closed = np.asarray(model_ctx.shutter_closed, bool)
+    gain = np.asarray(inst.gain, float)
+    cov = model_ctx.covariance()[np.ix_(bbl, bbl)]
+    wt = np.linalg.inv(np.linalg.cholesky(cov)).T
+    d = np.zeros(r1.shape[:2])
+    o = ~closed
+    diff = (apply_psf(r1[o], inst.psf_sigma_x_px, inst.psf_sigma_y_px, 7)
+            - apply_psf(r2[o], inst.psf_sigma_x_px, inst.psf_sigma_y_px, 7)) / gain
+    d[o] = ((diff[..., bbl] @ wt) ** 2).mean(axis=2) * (1 + 9 / 16) / 2
+    from scipy import ndimage
+
+    # One draw per pixel is a noisy estimate: pool it over the pixel's neighbours (edges share their fate).
+    d = ndimage.uniform_filter(d, size=3)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return d, {"median_sampling_variance": float(np.median(d[o])), "p90_sampling_variance": float(np.percentile(d[o], 90))}
 
 
 def effects_context(rec, inst, model_ctx, material, names, range_m):
@@ -114,12 +162,15 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
             out = record / ".loop-rerender"
             render.run(record, ctx=replace(model_ctx, site=site), out_name=out.name, log=None)
             return np.asarray(envi.open_cube(out / "raw.hdr"), np.float64)
-    log(f"loop: attributing the residual ({len(candidates)} candidate effects)")
     # Fitted on the good bands (the bad ones carry no trustworthy signal, and cost 40 % of the work);
     # the open lines next to the shutter edge are left out: there the model mirrors its PSF where the
     # real optics see scene beyond the edge, an approximation rather than an effect.
+    v, sampling = sampling_variance(record, model_ctx, np.asarray(rec.bbl, bool), log)
+    log(f"loop: attributing the residual ({len(candidates)} candidate effects; the model's sampling adds a median "
+        f"{sampling['median_sampling_variance']:.2f} x the noise variance per pixel)")
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
-                       synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), edge_lines=EDGE_LINES)
+                       synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), edge_lines=EDGE_LINES,
+                       pixel_variance=v, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST)
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)
@@ -145,7 +196,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
             "error_before": err_before, "error_after": err_after,
             "chi2_dof_before": summary["chi2_dof_before"], "chi2_dof_after": summary["chi2_dof_after"],
             "metrics_before": metrics_before, "metrics_after": metrics_after,
-            "diagnostics": summary["diagnostics"], "wall_s": time.perf_counter() - t0}
+            "diagnostics": {**summary["diagnostics"], "sampling": sampling}, "wall_s": time.perf_counter() - t0}
     envi.write_text_atomic(out / "model.toml", model_toml(loop["effects"], record))
     envi.write_text_atomic(out / "loop.json", json.dumps(loop, indent=1, default=float, allow_nan=False) + "\n")
     add_report_section(record, loop)

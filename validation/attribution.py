@@ -233,8 +233,10 @@ def _candidates(names, ctx: Context, used_open: np.ndarray, line_guess: float) -
 class _Problem:
     """The measured cube, the cube effects act on, the whitening and (without the synthetic's noise) a noise probe."""
 
-    def __init__(self, measured, synthetic, ctx, synthetic_noise, seed):
+    def __init__(self, measured, synthetic, ctx, synthetic_noise, seed, pixel_variance=None):
         self.ctx = ctx
+        #: per-pixel weight 1 / sqrt(1 + v): v is the model's own sampling variance in noise units
+        self.pw = None if pixel_variance is None else 1.0 / np.sqrt(1.0 + np.asarray(pixel_variance, float))
         self.m = measured
         self.exact = synthetic_noise is not None
         self.noise = np.asarray(synthetic_noise, float) if self.exact else None
@@ -262,8 +264,14 @@ class _Problem:
         out = apply_all(chain, self.base, self.ctx)
         return out + self.noise if self.exact else out
 
-    def white(self, cube) -> np.ndarray:
-        return cube @ self.wt
+    def white(self, cube, where=None) -> np.ndarray:
+        """Whitened residuals: the dark-line band covariance, and per pixel the model's sampling variance.
+        ``where``: the (lines, samples) mask that selected ``cube``'s rows, for a masked ``(n, bands)`` array."""
+        w = cube @ self.wt
+        if self.pw is None:
+            return w
+        pw = self.pw if where is None else self.pw[where]
+        return w * pw.reshape(pw.shape + (1,) * (w.ndim - pw.ndim))
 
     def correction(self, chain, mask) -> tuple[float, float]:
         """Expected change of the noise term and its standard deviation (0, 0 when exact or additive)."""
@@ -353,11 +361,11 @@ def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: i
         out = apply_all(after + [p], pre, ctx)
         if prob.exact:
             out += prob.noise
-        r = prob.white(m_mask - out[mask]).ravel()
+        r = prob.white(m_mask - out[mask], mask).ravel()
         if not reshapes:
             return r
         az = apply_all(after + [p], pre_probe, ctx) - apply_all(after + [p], pre_bias, ctx)
-        c = float((prob.wz2[mask] - (prob.white(az[mask]) ** 2).sum(axis=-1)).sum())
+        c = float((prob.wz2[mask] - (prob.white(az[mask], mask) ** 2).sum(axis=-1)).sum())
         return np.append(r, np.sqrt(max(c + offset, 0.0)))
 
     # Starts strictly inside the bounds: a start on a bound can stall the iteration there.
@@ -392,7 +400,7 @@ def _joint(prob: _Problem, fits: list[_Fit], mask) -> list[_Fit]:
 
     def fun(x):
         ch = chain(x)
-        r = prob.white(m_mask - prob.model(ch)[mask]).ravel()
+        r = prob.white(m_mask - prob.model(ch)[mask], mask).ravel()
         if prob.exact:
             return r
         c, _ = prob.correction(ch, mask)
@@ -416,10 +424,11 @@ def _folds(shape, mask, block: int) -> list[np.ndarray]:
 
 
 class _Selector:
-    def __init__(self, prob: _Problem, cands, *, bic_threshold, min_chi2_gain, max_effects,
+    def __init__(self, prob: _Problem, cands, *, bic_threshold, min_chi2_gain, max_effects, min_rel_gain=0.0,
                  stop_at_noise=True):
         self.prob, self.cands, self.stop_at_noise = prob, cands, stop_at_noise
         self.bic_threshold, self.min_chi2_gain, self.max_effects = bic_threshold, min_chi2_gain, max_effects
+        self.min_rel_gain = min_rel_gain
 
     def _score(self, fit: _Fit, ssr0: float, mask, k_before: int) -> None:
         prob = self.prob
@@ -478,7 +487,8 @@ class _Selector:
             scored.sort(key=lambda f: -f.delta_bic)
             winner = None
             for fit in scored:
-                if fit.delta_bic <= self.bic_threshold or fit.delta_ssr < self.min_chi2_gain * n:
+                if (fit.delta_bic <= self.bic_threshold or fit.delta_ssr < self.min_chi2_gain * n
+                        or fit.delta_ssr < self.min_rel_gain * ssr0):
                     break
                 fit.cv_gain = self._cv(fit, mask)
                 if fit.cv_gain > 0:
@@ -529,7 +539,7 @@ class _Selector:
 
 
 def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, phi: float,
-           bic_threshold: float, pfa: float = 0.01) -> list[dict]:
+           bic_threshold: float, pfa: float = 0.01, min_contrast: float = 0.0) -> list[dict]:
     """Compact groups of pixels whose whitened residual vectors stand out of the noise (open lines only).
 
     Each group is explained either as an object *occluding* the scene (one
@@ -554,6 +564,7 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
     n_all = int(valid.sum()) * bands
     per_pixel = math.log(n_all)  # one coverage parameter per pixel
     signal = model - prob.noise if prob.exact else model
+    typical = float(np.median(np.abs(signal[sl] - prob.bias[sl])))
     # Without the synthetic's noise, covering a pixel drops part of that noise: its expected whitened share.
     dropped = 0.0 if prob.exact else float(np.trace(prob.wt.T @ prob.cov_synth @ prob.wt))
     resid = m - model
@@ -566,7 +577,7 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
         region = ndimage.binary_dilation(comp, iterations=2) & valid & ~ctx.shutter_closed[:, None]
         r = resid[region]
         noise_r = model[region] - signal[region]
-        wr = prob.white(r)
+        wr = prob.white(r, region)
         best = None
         for kind in ("occluding", "added"):
             cover = comp[region].astype(float)
@@ -581,7 +592,7 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
                 else:  # pixel = model + c a
                     spec = (cover[:, None] * r).sum(axis=0) / c2
                     d = np.broadcast_to(spec, r.shape)
-                wd = prob.white(d)
+                wd = prob.white(d, region)
                 dd = (wd * wd).sum(axis=1)
                 cover = np.clip((wd * wr).sum(axis=1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
                 gain_px = 2 * cover * (wd * wr).sum(axis=1) - cover ** 2 * dd
@@ -599,11 +610,19 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
         delta_bic = delta_ssr / phi - (bands + 3) * math.log(n_all) - per_pixel * int((cover > 0).sum())
         if delta_bic <= bic_threshold:
             continue
+        # Practical relevance: an object differs from the scene it stands in by a visible fraction of it.
+        above = np.abs(signal[region] - prob.bias[region])[cover > 0]
+        # Against the scene's typical signal where the local one is faint (shadows, far forest): there a
+        # few counts of sampling difference would otherwise look like a contrasting object.
+        contrast = float(np.abs(d[cover > 0]).mean() / max(above.mean(), typical, 1e-9))
+        if contrast < min_contrast:
+            continue
         member = np.zeros(valid.shape, bool)
         member[region] = cover > 0
         ls, ss = np.nonzero(member)
         wt = cover[cover > 0]
         out.append({"mask": member, "region": region, "cover": cover, "kind": kind, "delta_bic": delta_bic,
+                    "contrast": contrast,
                     "line": float((ls * wt).sum() / wt.sum()), "sample": float((ss * wt).sum() / wt.sum()),
                     "area_px": float(wt.sum()),
                     "lines": [int(ls.min()), int(ls.max())], "samples": [int(ss.min()), int(ss.max())]})
@@ -800,7 +819,8 @@ def _effect_entry(fit: _Fit, ctx: Context) -> dict:
 def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL, rerender=None, seed: int = 0,
               synthetic_noise=None, valid=None, bic_threshold: float = 10.0, min_chi2_gain: float = 0.002,
               max_effects: int = 6, rerender_step: dict | None = None,
-              stop_at_noise: bool = True, bands=None, edge_lines: int = 0) -> AttributionResult:
+              stop_at_noise: bool = True, bands=None, edge_lines: int = 0,
+              pixel_variance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
     ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
@@ -810,7 +830,11 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     check that linearisation at the fitted value. ``synthetic_noise``: the
     noise [counts] the synthetic was rendered with (recommended: unbiased fits
     of blur and shifts). ``valid``: ``(lines, samples)`` pixels to use.
-    ``min_chi2_gain``: an effect must lower chi2/dof by at least this much.
+    ``min_chi2_gain``: an effect must lower chi2/dof by at least this much. ``pixel_variance``
+    ``(lines, samples)``: variance the model's own sampling adds per pixel, in units of the noise (the
+    whitening divides by ``sqrt(1 + v)``). Practical relevance on top of statistical significance:
+    ``min_rel_gain``, the fraction of the weighted residual an effect must explain; ``min_contrast``, the
+    fraction of the local signal by which a missing object must differ from the scene it stands in.
     ``stop_at_noise``: stop as soon as chi2/dof is within 3 sigma of 1 (off:
     every candidate is fitted and must fail BIC / held-out blocks on its own).
     ``bands``: the bands to fit on (indices or a boolean mask, e.g. the good-band
@@ -855,11 +879,11 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
                                                       "sun_azimuth": linearise("sun_azimuth", rerender, step)})
     ctx_full = ctx
     ctx = ctx_full.select_bands(fit_bands)
-    prob = _Problem(m, s, ctx, synthetic_noise, seed)
+    prob = _Problem(m, s, ctx, synthetic_noise, seed, pixel_variance)
     bands = m.shape[2]
     cands = _candidates(candidates, ctx, valid, coreg["line_shift_px"])
     table = []
-    selector = _Selector(prob, cands, bic_threshold=bic_threshold, min_chi2_gain=min_chi2_gain,
+    selector = _Selector(prob, cands, bic_threshold=bic_threshold, min_chi2_gain=min_chi2_gain, min_rel_gain=min_rel_gain,
                          max_effects=max_effects, stop_at_noise=stop_at_noise)
 
     ssr_before, _, w_before = prob.ssr([], valid)
@@ -875,7 +899,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
             chain = [f.pair for f in fits]
             model = prob.model(chain)
             phi = max(1.0, float((prob.white(m - model)[used] ** 2).sum()) / max(used.sum() * bands, 1))
-            found = _blobs(prob, model, ctx, used, phi, bic_threshold)
+            found = _blobs(prob, model, ctx, used, phi, bic_threshold, min_contrast=min_contrast)
             if not found:
                 break
             blobs += found
@@ -907,7 +931,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     for b, fill in zip(blobs, fills):
         effects.append({"name": "missing_object",
                         "params": {"line": b["line"], "sample": b["sample"], "area_px": b["area_px"],
-                                   "radius_px": math.sqrt(b["area_px"] / math.pi)},
+                                   "radius_px": math.sqrt(b["area_px"] / math.pi), "contrast": b.get("contrast", 0.0)},
                         "ci": {"line": [float(b["lines"][0]), float(b["lines"][1])],
                                "sample": [float(b["samples"][0]), float(b["samples"][1])]},
                         "delta_bic": b["delta_bic"], "kind": b["kind"],
