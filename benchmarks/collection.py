@@ -5,6 +5,9 @@ Prints, per rate: missed lines (goal 0); the median and p99 error of the recorde
 against the line period (the stamps follow the spectrometer's clock); the same for the host's
 arrival times (how evenly the controller takes lines in, the baseline a host-clock stamp would have);
 the encoder poll round trip and the angle error bound it gives (v * rtt / 2, in IFOVs).
+Then the demo-sized collection against the truth world (``configs/truth/thesis.toml``): the emulated
+spectrometer images every line from its pre-rendered panorama at the true angle; ``truth_late_lines_demo``
+counts lines that arrived more than one line period behind the 20 Hz schedule (goal 0).
 The headline (last line) is the 20 Hz p99 line-interval error.
 
     .venv/bin/python benchmarks/collection.py [--lines 1600]
@@ -12,11 +15,16 @@ The headline (last line) is the 20 Hz p99 line-interval error.
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# Run as a script, this folder comes first on sys.path, and benchmarks/drivers.py would shadow the package.
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
 import argparse
 import asyncio
 import dataclasses
 import tempfile
-from pathlib import Path
 
 import numpy as np
 
@@ -31,11 +39,11 @@ from sim.site import Site
 CFG = config_path("collection", "hourly.toml")
 
 
-async def one_scan(cfgs, emus, ins: Instrument, out: Path) -> dict:
+async def one_scan(cfgs, emus, ins: Instrument, out: Path, quick: bool = False) -> dict:
     cfg = load(CFG, CollectionConfig)
     site = load(config_path("site", "microscene.toml"), Site)
     ctl = Controller(build_devices(cfgs, emus.addresses), config=cfg, config_file=CFG, instrument=ins, site=site,
-                     out_root=out, socket_path=None, quick=False)
+                     out_root=out, socket_path=None, quick=quick)
     await ctl.start()
     try:
         folder, outcome = await ctl.collect()
@@ -51,11 +59,31 @@ async def one_scan(cfgs, emus, ins: Instrument, out: Path) -> dict:
     idx = np.array([int(round(t / period)) for t in (rec.utc_s - rec.utc_s[0])])
     expected = int(idx[-1]) + 1
     rtt = np.asarray(acq.encoder_rtt_s)
-    return {"missed": expected - rec.lines, "dropped": acq.dropped, "lines": rec.lines,
+    arrivals = np.asarray(acq.arrival_mono)
+    behind = arrivals - arrivals[0] - period * np.arange(len(arrivals))
+    return {"missed": expected - rec.lines, "late": int((behind - behind.min() > period).sum()), "dropped": acq.dropped, "lines": rec.lines,
             "stamp_med_ms": 1e3 * np.median(stamp_err), "stamp_p99_ms": 1e3 * np.percentile(stamp_err, 99),
             "arrival_med_ms": 1e3 * np.median(arrival_err), "arrival_p99_ms": 1e3 * np.percentile(arrival_err, 99),
             "rtt_med_ms": 1e3 * np.median(rtt),
             "angle_err_ifov": ins.angular_velocity_deg_s * np.median(rtt) / 2 / ins.ifov_deg}
+
+
+def truth_demo_scan() -> dict:
+    """The demo's quick collection with the thesis truth world behind the emulated spectrometer."""
+    from controller import clock
+    from controller.truth import DEFAULT_EMULATED_TIME, truth_source_factory
+
+    coll = load(CFG, CollectionConfig)
+    ins = coll.instrument(load(config_path("sensors", "misi.toml"), Instrument), True)
+    offset = clock.set_emulated(DEFAULT_EMULATED_TIME)
+    cfgs = fair_weather(device_configs())
+    w = cfgs.weather
+    cfgs = dataclasses.replace(cfgs, weather=dataclasses.replace(w, emulator=dataclasses.replace(
+        w.emulator, clock_offset_s=offset)))
+    factory = truth_source_factory(config_path("truth", "thesis.toml"), instrument=ins, collection=coll, quick=True,
+                                   device_configs=cfgs, when=clock.utcnow(), seed=5)
+    with tempfile.TemporaryDirectory() as tmp, start_all(cfgs, seed=5, scene_source_factory=factory) as emus:
+        return asyncio.run(one_scan(cfgs, emus, ins, Path(tmp), quick=True))
 
 
 def main() -> None:
@@ -70,6 +98,11 @@ def main() -> None:
             ins = dataclasses.replace(base, line_rate_hz=rate, lines_per_scan=args.lines,
                                       sweep_deg=base.sweep_deg * args.lines / base.lines_per_scan)
             results[rate] = asyncio.run(one_scan(cfgs, emus, ins, Path(tmp)))
+    truth = truth_demo_scan()
+    print(f"truth_lines_demo={truth['lines']}")
+    print(f"truth_missed_lines_demo={truth['missed']}")
+    print(f"truth_late_lines_demo={truth['late']}")
+    print(f"truth_arrival_interval_error_p99_ms_demo={truth['arrival_p99_ms']:.3f}")
     for rate in (100.0, 20.0):
         r, tag = results[rate], f"{rate:g}hz"
         print(f"lines_{tag}={r['lines']}")

@@ -287,6 +287,8 @@ def _read_lines_csv(path: Path, complete: bool):
             a = float(row["angle_deg"])
         except (TypeError, ValueError) as e:
             raise RecordError(path, f"bad row: {e}", n) from None
+        if t.tzinfo is None:
+            raise RecordError(path, f"utc {row['utc']!r} has no time zone (ISO 8601 ending in Z)", n)
         if row["shutter"] not in ("open", "closed"):
             raise RecordError(path, f"shutter is {row['shutter']!r}, not 'open' or 'closed'", n)
         if i != n - 2:
