@@ -59,6 +59,7 @@ from scipy import ndimage, optimize, stats
 
 from sim.effects import EFFECTS, ORDER, Context, apply_all, linearise, spectral_values
 from sim.sensor import correlated_noise, covariance_from_dark
+from validation.jsonable import jsonable
 
 #: Every effect of the library.
 ALL = tuple(EFFECTS)
@@ -85,20 +86,6 @@ class AttributionResult:
 # --- helpers ---------------------------------------------------------------------------------------------------
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def _dark_regions(closed: np.ndarray) -> list[np.ndarray]:
@@ -971,6 +958,6 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
         "n_samples": n_all, "exact_noise": prob.exact,
         "blobs_masked_px": int((valid & ~used).sum()),
     })
-    return AttributionResult(effects=_jsonable(effects), unexplained=_jsonable(unexplained),
+    return AttributionResult(effects=jsonable(effects), unexplained=jsonable(unexplained),
                              model_counts_after=model_after_full, chi2_dof_before=float(chi2_before),
-                             chi2_dof_after=float(chi2_after), diagnostics=_jsonable(diagnostics))
+                             chi2_dof_after=float(chi2_after), diagnostics=jsonable(diagnostics))

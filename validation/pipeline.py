@@ -8,8 +8,6 @@ writes files.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from . import glcm as _glcm
@@ -20,6 +18,7 @@ from . import report as _report
 from . import rx as _rx
 from . import spectra as _spectra
 from .report import render_report  # noqa: F401  (re-exported entry point)
+from validation.jsonable import jsonable
 
 __all__ = ["validate_pair", "render_report", "settings_for"]
 
@@ -35,21 +34,6 @@ def settings_for(quick: bool) -> dict:
             "train_per_class": 5000, "rx_quantile": 0.999, "max_detections": 100}
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    return x
 
 
 def _nearest(wl, good, target):
@@ -318,4 +302,4 @@ def validate_pair(measured, synthetic, wavelength_nm, bbl, material, material_na
         summ["RX detections measured / synthetic"] = \
             f"{rx_m['anomaly']['measured']['count']} / {rx_m['anomaly']['synthetic']['count']}"
     metrics["summary"] = summ
-    return _jsonable(metrics), figures
+    return jsonable(metrics), figures
