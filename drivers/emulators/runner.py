@@ -13,6 +13,16 @@ from .state import SharedState
 Serve = Callable[[SharedState, Callable[[object], None], asyncio.Event], Awaitable[None]]
 
 
+async def tick_until(stop: asyncio.Event, tick: Callable[[], None], period_s: float = 0.01) -> None:
+    """Call ``tick`` (a device's motion, delays, ...) every ``period_s`` until ``stop`` is set."""
+    while not stop.is_set():
+        tick()
+        try:
+            await asyncio.wait_for(stop.wait(), period_s)
+        except TimeoutError:
+            pass
+
+
 def run_emulator(serve: Serve, state_name: str, conn) -> None:
     """Process entry: *conn* is the launcher's pipe end; the address (or an error line) goes there."""
     state = SharedState.attach(state_name)

@@ -17,7 +17,9 @@ import asyncio
 
 from ..config import ShutterConfig
 from .pty_line import PtyLine
+from .runner import tick_until
 from .state import SharedState
+
 
 _PROMPT = b"> "
 
@@ -131,12 +133,7 @@ def serve(cfg: ShutterConfig, seed: int = 0):
         line.start(loop)
         announce(line.path)
         try:
-            while not stop.is_set():
-                sc10.tick()
-                try:
-                    await asyncio.wait_for(stop.wait(), 0.01)
-                except TimeoutError:
-                    pass
+            await tick_until(stop, sc10.tick)
         finally:
             line.close()
     return _serve

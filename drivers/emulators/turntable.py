@@ -21,7 +21,9 @@ from ..config import TurntableConfig
 from ..turntable import ACCEL_DATA_PER_USTEP_S2, VELOCITY_DATA_PER_USTEP_S
 from .motion import evaluate, end_time, hold, plan_move, plan_stop
 from .pty_line import PtyLine
+from .runner import tick_until
 from .state import SharedState
+
 
 _FAULT_FLAGS = {"stall": "FS", "encoder": "FQ", "limit": "WL"}
 _PRIORITY = ("FS", "FQ", "WL", "WS", "WH", "WR", "NI")
@@ -223,12 +225,7 @@ def serve(cfg: TurntableConfig, seed: int = 0):
         line.start(asyncio.get_running_loop())
         announce(line.path)
         try:
-            while not stop.is_set():
-                axis.tick()
-                try:
-                    await asyncio.wait_for(stop.wait(), 0.01)
-                except TimeoutError:
-                    pass
+            await tick_until(stop, axis.tick)
         finally:
             line.close()
     return _serve
