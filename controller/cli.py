@@ -46,7 +46,8 @@ def _load(name: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="microscene", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="microscene", description="Hourly collection with a line-scanning imaging "
+                                "spectrometer, its synthetic twin, validation and the closed loop.")
     sub = p.add_subparsers(dest="command", metavar="{" + ",".join(SUBCOMMANDS) + "}")
     for name, (_, help_) in SUBCOMMANDS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
