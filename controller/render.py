@@ -240,7 +240,8 @@ def run(record: Path, *, workers: int | None = None, scheduler: str | None = Non
     partial = rec.path / f".{out_name}.partial"
     shutil.rmtree(partial, ignore_errors=True)
     figures = render_to(partial, ctx, workers=workers, scheduler=scheduler, chunk_lines=chunk_lines, log=log)
-    names = _names(ctx)
+    # The names come from the scene alone: the parent never builds the tracer the workers trace with.
+    names = ctx.world.names()
     envi.write_text_atomic(partial / "truth.json", json.dumps({
         "materials": dict(enumerate(names["materials"])), "objects": dict(enumerate(names["objects"])),
         "seed": ctx.seed, "bbl": rec.bbl.astype(int).tolist(), **figures}, indent=1) + "\n")
@@ -248,15 +249,6 @@ def run(record: Path, *, workers: int | None = None, scheduler: str | None = Non
         shutil.rmtree(final)
     os.replace(partial, final)
     return final
-
-
-def _names(ctx: RenderContext) -> dict:
-    from sim.render import _cached
-
-    world = _cached("world", ctx.world, ctx.world.build)
-    scene = getattr(world.tracer, "scene", None)
-    return {"materials": list(world.materials.names),
-            "objects": list(getattr(scene, "object_names", ()))}
 
 
 def main(args) -> int:

@@ -102,11 +102,20 @@ class SceneWorld:
     seed: int = 0
     include_truth_only: bool = False
 
-    def build(self) -> BuiltWorld:
+    def _scene(self):
         from sim.scene.build import build_scene
+
+        return build_scene(self.scene, include_truth_only=self.include_truth_only, seed=self.seed)
+
+    def names(self) -> dict[str, list[str]]:
+        """The material and object name of each index in the truth images (the scene alone, no tracer)."""
+        scene = self._scene()
+        return {"materials": list(scene.material_names), "objects": list(scene.object_names)}
+
+    def build(self) -> BuiltWorld:
         from sim.tracer import Tracer
 
-        scene = build_scene(self.scene, include_truth_only=self.include_truth_only, seed=self.seed)
+        scene = self._scene()
         table = material_table(scene.material_names)
         # Shadow rays take one transmittance per material: its mean over the model grid.
         return BuiltWorld(Tracer(scene, table.transmittance.mean(axis=1)), table,
