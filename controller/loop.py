@@ -127,7 +127,6 @@ def effects_context(rec, inst, model_ctx, material, names, range_m):
 
 
 def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> dict:
-    from controller import calibrate as cal
     from controller import render, validate
     from controller.products import instrument_of
     from sim.calibrate import calibrate

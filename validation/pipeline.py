@@ -173,7 +173,6 @@ def validate_pair(measured, synthetic, wavelength_nm, bbl, material, material_na
 
     # --- GLCM texture (§4.4)
     gb = _nearest(wl, good, 555.0)
-    gbi = int(np.flatnonzero(good == gb)[0])
     both = np.concatenate([meas[..., gb][np.isfinite(meas[..., gb])], syn[..., gb][np.isfinite(syn[..., gb])]])
     vmin, vmax = (np.percentile(both, [0.5, 99.5]) if both.size else (0.0, 1.0))
     W, LV = cfg["glcm_window"], cfg["glcm_levels"]

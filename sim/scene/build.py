@@ -14,7 +14,7 @@ import numpy as np
 
 from .config import NULL, SceneConfig
 from .maps import (MapStack, MaterialImage, bump_gradient, bump_heights, grass_dirt_map, texture_zscores)
-from .mesh import Part, merge
+from .mesh import Part
 from .objects import DRAPED, footprint_radius_m, object_pieces
 from .terrain import dem_mesh, heights_m, pixel_centers, plate_mesh, procedural_dem, sample_height
 from .vegetation import TreeInstances, conifer, deciduous, grass_blades, instance, location_image, plant_trees
@@ -121,7 +121,6 @@ def build_scene(cfg: SceneConfig, *, include_truth_only: bool = False, seed: int
     tree yaw and jitter); ``dem`` replaces the procedural grey DEM (uint8-like
     (rows, cols) matching ``cfg.terrain``).
     """
-    rng = np.random.default_rng(seed)
     tc = cfg.terrain
     grey = procedural_dem(tc) if dem is None else np.asarray(dem)
     if grey.shape != (tc.rows, tc.cols):
