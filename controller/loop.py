@@ -39,7 +39,10 @@ EDGE_LINES = 3
 #: only when it differs from the scene it stands in by half the signal; fainter ones stay in the residual
 #: (reported unexplained, with where they live).
 MIN_REL_GAIN = 0.02
-MIN_CONTRAST = 0.50
+MIN_CONTRAST = 0.75
+#: Below these sizes an effect is statistically visible at high SNR but physically nothing (the record's
+#: own timing jitter moves the twin by that much): reported as negligible, not as what the model lacks.
+NEGLIGIBLE = {"pose_lag": lambda p, rate: abs(p["dt_s"]) * rate < 0.1}  # a tenth of a line
 
 
 def add_arguments(p) -> None:
@@ -191,6 +194,10 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
                                      np.asarray(inst.band_center_nm), bbl, as_image(material[open_]),
                                      dict(enumerate(names)), quick=quick, seed=seed)
     summary = result.to_dict()
+    negligible = [e for e in summary["effects"]
+                  if e["name"] in NEGLIGIBLE and NEGLIGIBLE[e["name"]](e["params"], inst.line_rate_hz)]
+    summary["effects"] = [e for e in summary["effects"] if e not in negligible]
+    summary["diagnostics"]["negligible_effects"] = negligible
     loop = {"effects": summary["effects"], "unexplained": summary["unexplained"],
             "error_before": err_before, "error_after": err_after,
             "chi2_dof_before": summary["chi2_dof_before"], "chi2_dof_after": summary["chi2_dof_after"],
