@@ -36,7 +36,7 @@ from controller import records
 from controller.collection_config import CollectionConfig
 from controller.config import config_path, file_hash, load
 from controller.control_socket import ControlServer, default_socket_path
-from controller.engine import Outcome, RunEngine, Suspender
+from controller.engine import Outcome, RunEngine, Suspender, cancel_and_wait
 from controller.plans import CollectionContext, Devices, Refused, check_disk, collection_plan, make_safe
 from controller.weather_log import DayMetFile, WeatherService
 from drivers.base import DeviceError
@@ -161,9 +161,7 @@ class Controller:
         self._tasks.append(asyncio.ensure_future(self.weather.serve()))
 
     async def stop(self) -> None:
-        for t in self._tasks:
-            t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await cancel_and_wait(*self._tasks)
         self._tasks = []
         if self._server is not None:
             await self._server.close()

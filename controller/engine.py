@@ -39,6 +39,19 @@ from typing import Any
 from drivers.base import DeviceError
 
 
+async def cancel_and_wait(*tasks: asyncio.Future) -> None:
+    """Cancel *tasks* and wait until every one has ended.
+
+    A cancellation can be swallowed by library code (Python 3.11's ``asyncio.wait_for`` drops one
+    that arrives as its awaited future completes: a line frame every 50 ms makes that likely), and a
+    task that missed it would run on forever; so each task still running is cancelled again."""
+    while pending := [t for t in tasks if not t.done()]:
+        for t in pending:
+            t.cancel()
+        await asyncio.wait(pending, timeout=1.0)
+    await asyncio.gather(*tasks, return_exceptions=True)
+
+
 @dataclass(frozen=True)
 class Msg:
     command: str
@@ -296,9 +309,7 @@ class RunEngine:
                     raise self._operator_abort()
                 self._check_suspenders()
         finally:
-            if not task.done():
-                task.cancel()
-                await asyncio.gather(task, return_exceptions=True)
+            await cancel_and_wait(task)
 
     def _check_suspenders(self) -> None:
         reason = self.tripped()
@@ -330,7 +341,8 @@ class RunEngine:
                                  f"not clear ({self.tripped()})", suspender=self.tripped())
                 self._wake.clear()
                 try:
-                    await asyncio.wait_for(self._wake.wait(), timeout=min(left, 1.0))
+                    async with asyncio.timeout(min(left, 1.0)):
+                        await self._wake.wait()
                 except TimeoutError:
                     pass
         finally:
@@ -358,9 +370,7 @@ class RunEngine:
 
     async def _cancel_background(self) -> None:
         tasks, self._background = list(self._background), set()
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        await cancel_and_wait(*tasks)
 
     async def _make_safe(self, park: bool) -> None:
         try:

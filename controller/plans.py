@@ -49,7 +49,7 @@ import numpy as np
 
 from controller import clock
 from controller.collection_config import CollectionConfig
-from controller.engine import Plan, call, checkpoint, spawn
+from controller.engine import Plan, call, cancel_and_wait, checkpoint, spawn
 from controller.records import RecordWriter
 from controller.weather_log import WeatherService, snapshot_row
 from drivers.base import (DeviceError, DeviceFault, DeviceTimeout, LineFrame, NotConnected, ProtocolError, Shutter,
@@ -217,9 +217,7 @@ class Acquisition:
             self._encoder_done.set()
             await encoder
         finally:
-            if not encoder.done():
-                encoder.cancel()
-            await asyncio.gather(encoder, return_exceptions=True)
+            await cancel_and_wait(encoder)
             self._release(final=True)
             await asyncio.get_running_loop().run_in_executor(None, self._drain_writer)
         if self._write_error is not None:
@@ -356,8 +354,8 @@ async def start_flight(ctx: CollectionContext) -> None:
     # At least the dark lines asked for, and the table at the start angle (its acceleration lags the run-up).
     limit_s = 2.0 * n / ins.line_rate_hz + 10.0
     try:
-        await asyncio.wait_for(acq.wait_until(lambda: acq.dark_start >= n and acq.encoder_deg
-                                              and acq.encoder_deg[-1] >= start), limit_s)
+        async with asyncio.timeout(limit_s):
+            await acq.wait_until(lambda: acq.dark_start >= n and acq.encoder_deg and acq.encoder_deg[-1] >= start)
     except TimeoutError:
         raise DeviceFault("turntable", f"did not reach the start angle {ctx.start_angle_deg:g} deg in {limit_s:g} s "
                                        f"(at {acq.encoder_deg[-1] if acq.encoder_deg else float('nan'):.3f} deg)") from None

@@ -13,6 +13,7 @@ import asyncio
 import sys
 
 from controller import collect
+from controller.engine import cancel_and_wait
 from controller.scheduler import HourlySchedule, Scheduler
 from drivers.base import DeviceError
 
@@ -47,8 +48,7 @@ async def serve(ctl: collect.Controller, *, run_now: bool = False, hold: bool = 
         while sched.running is not None:  # the abort closes the record first
             await asyncio.sleep(0.05)
     finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+        await cancel_and_wait(task)
         await ctl.stop()
 
 

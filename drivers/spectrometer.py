@@ -150,8 +150,8 @@ class LinkSpectrometer(Spectrometer):
         for d in delays:
             await asyncio.sleep(d)
             try:
-                self._reader, self._writer = await asyncio.wait_for(
-                    asyncio.open_connection(self.host, self.port, limit=1 << 22), self._t(timeout))
+                async with asyncio.timeout(self._t(timeout)):
+                    self._reader, self._writer = await asyncio.open_connection(self.host, self.port, limit=1 << 22)
                 break
             except (OSError, TimeoutError) as e:
                 last = e
@@ -248,7 +248,8 @@ class LinkSpectrometer(Spectrometer):
             except OSError as e:
                 raise NotConnected(DEVICE, f"link lost sending {text!r}: {e}") from None
             try:
-                reply = await asyncio.wait_for(self._replies.get(), self._t(timeout))
+                async with asyncio.timeout(self._t(timeout)):
+                    reply = await self._replies.get()
             except TimeoutError:
                 raise DeviceTimeout(DEVICE, f"no reply to {text!r} in {self._t(timeout)} s") from None
         if isinstance(reply, Exception):
@@ -297,7 +298,8 @@ class LinkSpectrometer(Spectrometer):
                 item, self._pending = self._pending, None
             else:
                 try:
-                    item = await asyncio.wait_for(self._frames.get(), t)
+                    async with asyncio.timeout(t):
+                        item = await self._frames.get()
                 except TimeoutError:
                     raise DeviceTimeout(DEVICE, f"no line frame for {t:.3g} s (expected line {self._expected})") from None
             if isinstance(item, Exception):

@@ -107,7 +107,8 @@ class ModbusWeatherStation(WeatherStation):
             await asyncio.sleep(d)
             client = self._new_client(timeout)
             try:
-                ok = await asyncio.wait_for(client.connect(), timeout + 0.5)
+                async with asyncio.timeout(timeout + 0.5):
+                    ok = await client.connect()
             except (TimeoutError, OSError, ModbusException) as e:
                 ok, last = False, str(e) or type(e).__name__
             if ok:
@@ -131,7 +132,8 @@ class ModbusWeatherStation(WeatherStation):
             await self._connect(timeout)
         fn = self.client.read_input_registers if table == "input" else self.client.read_holding_registers
         try:
-            rr = await asyncio.wait_for(fn(address, count=count, device_id=self.config.unit_id), timeout)
+            async with asyncio.timeout(timeout):
+                rr = await fn(address, count=count, device_id=self.config.unit_id)
         except (TimeoutError, ModbusIOException) as e:
             raise DeviceTimeout(DEVICE, f"no valid reply reading {table} {address}+{count} in {timeout} s "
                                         f"({e or 'timeout'})") from None

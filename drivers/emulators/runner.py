@@ -18,7 +18,8 @@ async def tick_until(stop: asyncio.Event, tick: Callable[[], None], period_s: fl
     while not stop.is_set():
         tick()
         try:
-            await asyncio.wait_for(stop.wait(), period_s)
+            async with asyncio.timeout(period_s):
+                await stop.wait()
         except TimeoutError:
             pass
 

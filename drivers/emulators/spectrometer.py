@@ -130,7 +130,8 @@ class LineScanner:
             self.last = i
             if w.transport.get_write_buffer_size() > 4 * frame_bytes:
                 try:
-                    await asyncio.wait_for(w.drain(), period)
+                    async with asyncio.timeout(period):
+                        await w.drain()
                 except (TimeoutError, ConnectionError):
                     pass
 
@@ -151,7 +152,8 @@ def serve(cfg: SpectrometerConfig, seed: int = 0, scene_source_factory: SceneSou
                     if state.fault("spectrometer")[0] == "drop":
                         break
                     try:
-                        raw = await asyncio.wait_for(reader.readline(), 0.05)
+                        async with asyncio.timeout(0.05):
+                            raw = await reader.readline()
                     except TimeoutError:
                         continue
                     if not raw:

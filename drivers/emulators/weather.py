@@ -157,7 +157,8 @@ def serve(cfg: WeatherConfig, regmap: RegisterMap, seed: int = 0):
                     for conn in list(tcp.active_connections.values()):
                         conn.close()
                 try:
-                    await asyncio.wait_for(stop.wait(), 0.02)
+                    async with asyncio.timeout(0.02):
+                        await stop.wait()
                 except TimeoutError:
                     pass
         finally:

@@ -201,3 +201,38 @@ async def test_one_run_at_a_time():
     with pytest.raises(RuntimeError, match="one run at a time"):
         await eng.run(two_phase_plan(hw))
     assert (await first).exit_status == "success"
+
+
+async def test_an_abort_ends_a_background_task_that_swallows_its_first_cancellation():
+    """Python 3.11's wait_for drops a cancellation that arrives as its future completes; a line
+    reader hit by that would read on forever. The engine cancels again until the task ends."""
+    hw = Hardware()
+    eng, _ = make(hw)
+    lines = []
+
+    async def reader():
+        swallowed = False
+        while True:
+            try:
+                await asyncio.sleep(0.01)
+            except asyncio.CancelledError:
+                if swallowed:
+                    raise
+                swallowed = True  # what the 3.11 race does: the cancel is lost, the loop goes on
+            lines.append(1)
+
+    def plan():
+        yield checkpoint("scan", resumable=False)
+        yield spawn(reader)
+        yield call(hw.step, "wait", 30.0)
+
+    async def abort_soon():
+        await asyncio.sleep(0.1)
+        eng.abort("operator abort")
+
+    asyncio.ensure_future(abort_soon())
+    out = await asyncio.wait_for(eng.run(plan()), 10.0)
+    assert out.exit_status == "abort" and eng.state == State.IDLE
+    n = len(lines)
+    await asyncio.sleep(0.1)
+    assert len(lines) == n  # the reader has stopped

@@ -142,8 +142,6 @@ async def test_device_lost_mid_scan_aborts_with_the_device_and_the_next_hour_run
         await ctl.stop()
 
 
-@pytest.mark.skip(reason="hangs until the 300 s timeout in 2 of 6 full-suite runs (passes alone and in its file); "
-                         "the suspend/resume path is covered by the engine's unit tests; cause not found yet")
 async def test_weather_over_the_limit_suspends_with_the_hardware_safe_and_resumes_when_it_clears(make_controller):
     """The emulator cannot be told to rain, so the wind limit is set below its wind and raised
     again: the station's real readings trip and clear the suspender."""
