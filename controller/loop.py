@@ -172,7 +172,8 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
         f"{sampling['median_sampling_variance']:.2f} x the noise variance per pixel)")
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
                        synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), edge_lines=EDGE_LINES,
-                       pixel_variance=v, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST)
+                       pixel_variance=v, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST,
+                       negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst.line_rate_hz))
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)
@@ -194,10 +195,9 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
                                      np.asarray(inst.band_center_nm), bbl, as_image(material[open_]),
                                      dict(enumerate(names)), quick=quick, seed=seed)
     summary = result.to_dict()
-    negligible = [e for e in summary["effects"]
-                  if e["name"] in NEGLIGIBLE and NEGLIGIBLE[e["name"]](e["params"], inst.line_rate_hz)]
-    summary["effects"] = [e for e in summary["effects"] if e not in negligible]
-    summary["diagnostics"]["negligible_effects"] = negligible
+    summary["diagnostics"]["negligible_effects"] = [
+        {k: c[k] for k in ("round", "candidate", "params", "delta_bic")}
+        for c in summary["diagnostics"]["candidates"] if c.get("negligible")]
     loop = {"effects": summary["effects"], "unexplained": summary["unexplained"],
             "error_before": err_before, "error_after": err_after,
             "chi2_dof_before": summary["chi2_dof_before"], "chi2_dof_after": summary["chi2_dof_after"],

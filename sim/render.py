@@ -334,10 +334,9 @@ def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
         return _LineRays(dirs, hits, h, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, k), np.int32), irr)
     P, Ng = hits.point[h], hits.normal[h].astype(float)
     vis = tracer.sun_visibility(P, Ng, to_sun)
-    bg_dirs, bg = tracer.background(P, Ng, k, line_rng(ctx.seed, STREAM_SKY, line))
-    sky = ~np.asarray(bg.hit).reshape(len(h), k)
+    bg_dirs, bg_mat = tracer.background_materials(P, Ng, k, line_rng(ctx.seed, STREAM_SKY, line))
+    sky = bg_mat < 0
     weight = atmos.sky_view_weight(bg_dirs, sky, to_sun, atm.sky_type)
-    bg_mat = np.where(bg.hit, bg.material, -1).reshape(len(h), k).astype(np.int32)
     return _LineRays(dirs, hits, h, vis, sky.mean(axis=1), weight, bg_mat, irr)
 
 

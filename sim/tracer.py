@@ -174,6 +174,10 @@ class Tracer:
         """Closest hits of rays (n, 3), (n, 3); unit directions expected. NULL texels are passed through."""
         O = np.ascontiguousarray(origins, np.float32)
         D = np.ascontiguousarray(directions, np.float32)
+        return self._hits(O, D, *self._closest(O, D, max_layers))
+
+    def _closest(self, O, D, max_layers: int):
+        """(face, t, material, uv) of the closest non-NULL hits of float32 rays (face -1: a miss)."""
         r = self._full.run(O, D, output=1)
         face = r["primID"]
         t_tot = r["tfar"].astype(np.float64)
@@ -195,7 +199,7 @@ class Tracer:
             if layer == max_layers - 1:
                 face[null[still]] = -1
             null = null[still]
-        return self._hits(O, D, face, t_tot, mat, uv)
+        return face, t_tot, mat, uv
 
     def _hits(self, O, D, face, t, mat, uv):
         n = len(face)
@@ -299,3 +303,12 @@ class Tracer:
         """
         O, D, _ = self._surface_rays(points, normals, n_rays, rng)
         return D.reshape(len(points), n_rays, 3), self.trace(O, D)
+
+    def background_materials(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        """The rays of :meth:`background` (same draws) and only the material each one hits, (n, n_rays)
+        int32, -1 for sky: all that L_b needs, without the hit attributes (normals, bump and texture
+        maps) of the ~10^5 background rays a line casts."""
+        O, D, _ = self._surface_rays(points, normals, n_rays, rng)
+        face, _, mat, _ = self._closest(O, D, 16)
+        return D.reshape(len(points), n_rays, 3), np.where(face >= 0, mat, -1).astype(np.int32).reshape(len(points), n_rays)

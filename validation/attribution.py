@@ -170,6 +170,7 @@ class _Fit:
     phi: float = 1.0
     area: float = 1.0
     resid: np.ndarray | None = None  #: whitened residual on the fit's mask (exact-noise fits), flattened
+    negligible: bool = False  #: significant but physically too small to be what the model lacks
 
     @property
     def pair(self):
@@ -412,8 +413,9 @@ def _folds(shape, mask, block: int) -> list[np.ndarray]:
 
 class _Selector:
     def __init__(self, prob: _Problem, cands, *, bic_threshold, min_chi2_gain, max_effects, min_rel_gain=0.0,
-                 stop_at_noise=True):
+                 stop_at_noise=True, negligible=None):
         self.prob, self.cands, self.stop_at_noise = prob, cands, stop_at_noise
+        self.negligible = negligible
         self.bic_threshold, self.min_chi2_gain, self.max_effects = bic_threshold, min_chi2_gain, max_effects
         self.min_rel_gain = min_rel_gain
 
@@ -477,6 +479,9 @@ class _Selector:
                 if (fit.delta_bic <= self.bic_threshold or fit.delta_ssr < self.min_chi2_gain * n
                         or fit.delta_ssr < self.min_rel_gain * ssr0):
                     break
+                if self.negligible is not None and self.negligible(fit.cand.name, fit.cand.params(fit.x)):
+                    fit.negligible = True  # never chosen, so never applied: the next candidate may win
+                    continue
                 fit.cv_gain = self._cv(fit, mask)
                 if fit.cv_gain > 0:
                     winner = fit
@@ -484,7 +489,8 @@ class _Selector:
             for fit in scored:
                 table.append({"round": rnd, "candidate": fit.cand.label, "params": fit.cand.params(fit.x),
                               "delta_ssr": fit.delta_ssr, "delta_bic": fit.delta_bic, "cv_gain": fit.cv_gain,
-                              "phi": fit.phi, "corr_area_px": fit.area, "chosen": fit is winner})
+                              "phi": fit.phi, "corr_area_px": fit.area, "chosen": fit is winner,
+                              "negligible": fit.negligible})
             if winner is None:
                 break
             self.fits.append(winner)
@@ -807,7 +813,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
               synthetic_noise=None, valid=None, bic_threshold: float = 10.0, min_chi2_gain: float = 0.002,
               max_effects: int = 6, rerender_step: dict | None = None,
               stop_at_noise: bool = True, bands=None, edge_lines: int = 0,
-              pixel_variance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0) -> AttributionResult:
+              pixel_variance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0,
+              negligible=None) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
     ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
@@ -822,7 +829,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     whitening divides by ``sqrt(1 + v)``). Practical relevance on top of statistical significance:
     ``min_rel_gain``, the fraction of the weighted residual an effect must explain; ``min_contrast``, the
     fraction of the local signal by which a missing object must differ from the scene it stands in.
-    ``stop_at_noise``: stop as soon as chi2/dof is within 3 sigma of 1 (off:
+    ``negligible(name, params) -> bool``: a fit statistically significant but physically nothing (a pose
+    lag of a hundredth of a line) is not chosen; it stays in the candidate table, marked. ``stop_at_noise``: stop as soon as chi2/dof is within 3 sigma of 1 (off:
     every candidate is fitted and must fail BIC / held-out blocks on its own).
     ``bands``: the bands to fit on (indices or a boolean mask, e.g. the good-band
     list; default all); the effects found are applied to every band of
@@ -871,7 +879,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     cands = _candidates(candidates, ctx, valid, coreg["line_shift_px"])
     table = []
     selector = _Selector(prob, cands, bic_threshold=bic_threshold, min_chi2_gain=min_chi2_gain, min_rel_gain=min_rel_gain,
-                         max_effects=max_effects, stop_at_noise=stop_at_noise)
+                         max_effects=max_effects, stop_at_noise=stop_at_noise, negligible=negligible)
 
     ssr_before, _, w_before = prob.ssr([], valid)
     n_all = int(valid.sum()) * bands

@@ -75,6 +75,10 @@ class PlaneAndBoxTracer:
         O = np.repeat(self._from(points, normals), n_rays, axis=0)
         return D, self.trace(O, D.reshape(-1, 3))
 
+    def background_materials(self, points, normals, n_rays, rng):
+        D, h = self.background(points, normals, n_rays, rng)
+        return D, np.where(h.hit, h.material, -1).reshape(len(points), n_rays)
+
 
 @dataclass(frozen=True)
 class PlaneAndBox:

@@ -137,6 +137,9 @@ def test_background_sampler_returns_hits_of_cosine_rays():
     assert D.shape == (1, 500, 3) and np.all(D[..., 2] > 0)
     assert {s.object_names[o] for o in h.object[h.hit]} == {"ceiling"}
     assert h.hit.mean() > 0.9
+    D2, mat = Tracer(s).background_materials(np.array([[0, 0, 0.0]]), np.array([[0, 0, 1.0]]), 500,
+                                             np.random.default_rng(3))
+    assert np.array_equal(D2, D) and np.array_equal(mat[0], np.where(h.hit, h.material, -1))
 
 
 def layered_scene():

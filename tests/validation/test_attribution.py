@@ -262,3 +262,15 @@ def test_result_is_json_able():
     text = json.dumps(result.to_dict())
     assert "stray_light" in text
     assert result.model_counts_after.shape == measured.shape
+
+
+def test_a_negligible_effect_is_neither_selected_nor_applied():
+    """A fit judged physically negligible stays in the candidate table, marked, and is never chosen
+    (so never applied to the twin after the loop)."""
+    ctx, _, _ = scene()
+    measured, synthetic, noise = collection(7, [("pose_lag", {"dt_s": 1.2 / 20.0})])
+    result = attribute(measured, synthetic, ctx, synthetic_noise=noise,
+                       negligible=lambda name, p: name == "pose_lag")
+    assert "pose_lag" not in names(result)
+    marked = [c for c in result.diagnostics["candidates"] if c["candidate"] == "pose_lag" and c["negligible"]]
+    assert marked and not marked[0]["chosen"]
