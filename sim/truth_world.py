@@ -197,10 +197,12 @@ class TruthWorld:
     def _prerender(self, n_fine: int, log) -> np.ndarray:
         spec, inst, f = self.spec, self.spec.instrument, self.spec.subsamples
         shift = spec.params("band_shift")
-        centres = list(inst.band_center_nm) if shift is None else [c + shift["d_lambda_nm"] for c in inst.band_center_nm]
+        d = 0.0 if shift is None else shift["d_lambda_nm"]
+        centres = [c + d for c in inst.band_center_nm]
         # Point samples on the fine grid: f x f per nominal pixel, one ray each.
         fine_inst = replace(inst, pixels_per_line=self.samples * f, lines_per_scan=n_fine,
                             sweep_deg=n_fine * self.fine, band_center_nm=centres, oversampling=1,
+                            vis_good_nm=[w + d for w in inst.vis_good_nm], nir_good_nm=[w + d for w in inst.nir_good_nm],
                             dark_lines_start=0, dark_lines_end=0)
         angles = self.a0 + (np.arange(n_fine) + 0.5) * self.fine
         poses = tuple(mount_pose(float(a), spec.mount) for a in angles)

@@ -122,3 +122,19 @@ def test_specular_is_refused_with_its_reason(setup):
     spec, _ = setup
     with pytest.raises(ValueError, match="does not inject 'specular'"):
         replace(spec, profile=profile({"name": "specular", "params": {"amplitude": 5.0}}))
+
+
+def test_band_shift_moves_the_band_centres_of_the_truth(setup):
+    """The truth's bands centred d nm longer than declared: to first order L(lambda + d) = L + d dL/dlambda
+    (``sim.effects``' band_shift operator), and its good-band lists move with it."""
+    spec, clean = setup
+    d = 2.0
+    shifted = TruthWorld(replace(spec, profile=profile({"name": "band_shift", "params": {"d_lambda_nm": d}})))
+    a, b = clean.radiance_line(A0 + 3.0), shifted.radiance_line(A0 + 3.0)
+    wl = np.asarray(spec.instrument.band_center_nm)
+    predicted = d * np.gradient(a, wl, axis=-1)
+    change = b - a
+    big = np.abs(predicted) > 0.2 * np.abs(predicted).max()
+    assert big.sum() > 10
+    rel = np.abs(change[big] - predicted[big]) / np.abs(predicted[big])
+    assert np.median(rel) < 0.3 and np.corrcoef(change.ravel(), predicted.ravel())[0, 1] > 0.9
