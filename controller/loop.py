@@ -27,6 +27,7 @@ import numpy as np
 
 from controller import envi
 from controller.records import RecordError, read_record
+from sim.effects import spectral_values
 
 
 #: Open lines at each end of the open block left out of the attribution fit (the PSF's half width).
@@ -35,14 +36,24 @@ EDGE_LINES = 3
 #: approximations (sub-pixel sampling, the turbidity estimate) at the 0.1-1 % level, which thousands of
 #: pixels make "significant". An effect must explain 2 % of the weighted residual. Localised differences
 #: from sub-pixel geometry (thin trunks, net holes, the truth's regular 4 x 4 grid against the model's
-#: stratified 3 x 3) reach 10-40 % of the local signal on clean truths, so an object is reported missing
-#: only when it differs from the scene it stands in by half the signal; fainter ones stay in the residual
-#: (reported unexplained, with where they live).
+#: stratified 3 x 3) reach 33 % of the local signal over tens to hundreds of pixels on clean truths, and up
+#: to 80 % in blobs of one to three pixels, but stand out of the noise by at most 2-5 sigma per band and
+#: pixel (whitened, RMS); the rock the model lacks differs by 74 % over ~40 pixels at 7 sigma
+#: (tests/e2e/rock_collection.toml). So an object is reported missing when it covers at least 2 x 2 pixels,
+#: differs from the scene it stands in by half the signal and stands out by 5 sigma; the rest stays in the
+#: residual (reported unexplained, with where it lives).
 MIN_REL_GAIN = 0.02
-MIN_CONTRAST = 0.75
-#: Below these sizes an effect is statistically visible at high SNR but physically nothing (the record's
-#: own timing jitter moves the twin by that much): reported as negligible, not as what the model lacks.
-NEGLIGIBLE = {"pose_lag": lambda p, rate: abs(p["dt_s"]) * rate < 0.1}  # a tenth of a line
+MIN_CONTRAST = 0.5
+MIN_AREA_PX = 4.0
+MIN_SIGMA = 5.0
+#: Below these sizes an effect is statistically visible at high SNR but physically nothing: a pose lag of
+#: under a tenth of a line is the record's own timing jitter; a gain error of under 1 % in every band is
+#: within the model's radiometric approximations (the turbidity estimated from the weather, the CIE sky),
+#: and clean truths show one of 0.2-0.5 %. Reported as negligible, not as what the model lacks.
+NEGLIGIBLE = {
+    "pose_lag": lambda p, inst: abs(p["dt_s"]) * inst.line_rate_hz < 0.1,
+    "gain": lambda p, inst: float(np.abs(spectral_values(p, "error", np.linspace(-1.0, 1.0, 201))).max()) < 0.01,
+}
 
 
 def add_arguments(p) -> None:
@@ -172,8 +183,9 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
         f"{sampling['median_sampling_variance']:.2f} x the noise variance per pixel)")
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
                        synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), edge_lines=EDGE_LINES,
-                       pixel_variance=v, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST,
-                       negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst.line_rate_hz))
+                       pixel_variance=v, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST, min_area_px=MIN_AREA_PX,
+                       min_sigma=MIN_SIGMA,
+                       negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst))
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)

@@ -532,7 +532,8 @@ class _Selector:
 
 
 def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, phi: float,
-           bic_threshold: float, pfa: float = 0.01, min_contrast: float = 0.0) -> list[dict]:
+           bic_threshold: float, pfa: float = 0.01, min_contrast: float = 0.0, min_area_px: float = 0.0,
+           min_sigma: float = 0.0) -> list[dict]:
     """Compact groups of pixels whose whitened residual vectors stand out of the noise (open lines only).
 
     Each group is explained either as an object *occluding* the scene (one
@@ -601,21 +602,22 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
             continue
         delta_ssr, kind, spec, cover, d = best
         delta_bic = delta_ssr / phi - (bands + 3) * math.log(n_all) - per_pixel * int((cover > 0).sum())
-        if delta_bic <= bic_threshold:
+        if delta_bic <= bic_threshold or float(cover.sum()) < min_area_px:
             continue
+        sigma = math.sqrt(max(delta_ssr, 0.0) / phi / (float(cover.sum()) * bands))
         # Practical relevance: an object differs from the scene it stands in by a visible fraction of it.
         above = np.abs(signal[region] - prob.bias[region])[cover > 0]
         # Against the scene's typical signal where the local one is faint (shadows, far forest): there a
         # few counts of sampling difference would otherwise look like a contrasting object.
         contrast = float(np.abs(d[cover > 0]).mean() / max(above.mean(), typical, 1e-9))
-        if contrast < min_contrast:
+        if contrast < min_contrast or sigma < min_sigma:
             continue
         member = np.zeros(valid.shape, bool)
         member[region] = cover > 0
         ls, ss = np.nonzero(member)
         wt = cover[cover > 0]
         out.append({"mask": member, "region": region, "cover": cover, "kind": kind, "delta_bic": delta_bic,
-                    "contrast": contrast,
+                    "contrast": contrast, "sigma": sigma,
                     "line": float((ls * wt).sum() / wt.sum()), "sample": float((ss * wt).sum() / wt.sum()),
                     "area_px": float(wt.sum()),
                     "lines": [int(ls.min()), int(ls.max())], "samples": [int(ss.min()), int(ss.max())]})
@@ -813,8 +815,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
               synthetic_noise=None, valid=None, bic_threshold: float = 10.0, min_chi2_gain: float = 0.002,
               max_effects: int = 6, rerender_step: dict | None = None,
               stop_at_noise: bool = True, bands=None, edge_lines: int = 0,
-              pixel_variance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0,
-              negligible=None) -> AttributionResult:
+              pixel_variance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0, min_area_px: float = 0.0,
+              min_sigma: float = 0.0, negligible=None) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
     ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
@@ -828,7 +830,9 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     ``(lines, samples)``: variance the model's own sampling adds per pixel, in units of the noise (the
     whitening divides by ``sqrt(1 + v)``). Practical relevance on top of statistical significance:
     ``min_rel_gain``, the fraction of the weighted residual an effect must explain; ``min_contrast``, the
-    fraction of the local signal by which a missing object must differ from the scene it stands in.
+    fraction of the local signal by which a missing object must differ from the scene it stands in, and
+    ``min_area_px`` the pixels it must cover (resolved, not a sub-pixel edge), ``min_sigma`` the noise sigmas
+    (RMS over its pixels and bands, whitened) by which it must stand out.
     ``negligible(name, params) -> bool``: a fit statistically significant but physically nothing (a pose
     lag of a hundredth of a line) is not chosen; it stays in the candidate table, marked. ``stop_at_noise``: stop as soon as chi2/dof is within 3 sigma of 1 (off:
     every candidate is fitted and must fail BIC / held-out blocks on its own).
@@ -894,7 +898,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
             chain = [f.pair for f in fits]
             model = prob.model(chain)
             phi = max(1.0, float((prob.white(m - model)[used] ** 2).sum()) / max(used.sum() * bands, 1))
-            found = _blobs(prob, model, ctx, used, phi, bic_threshold, min_contrast=min_contrast)
+            found = _blobs(prob, model, ctx, used, phi, bic_threshold, min_contrast=min_contrast,
+                           min_area_px=min_area_px, min_sigma=min_sigma)
             if not found:
                 break
             blobs += found
@@ -926,7 +931,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     for b, fill in zip(blobs, fills):
         effects.append({"name": "missing_object",
                         "params": {"line": b["line"], "sample": b["sample"], "area_px": b["area_px"],
-                                   "radius_px": math.sqrt(b["area_px"] / math.pi), "contrast": b.get("contrast", 0.0)},
+                                   "radius_px": math.sqrt(b["area_px"] / math.pi), "contrast": b.get("contrast", 0.0),
+                                   "sigma": b.get("sigma", 0.0)},
                         "ci": {"line": [float(b["lines"][0]), float(b["lines"][1])],
                                "sample": [float(b["samples"][0]), float(b["samples"][1])]},
                         "delta_bic": b["delta_bic"], "kind": b["kind"],
