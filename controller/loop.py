@@ -49,10 +49,12 @@ MIN_SIGMA = 5.0
 #: Below these sizes an effect is statistically visible at high SNR but physically nothing: a pose lag of
 #: under a tenth of a line is the record's own timing jitter; a gain error of under 1 % in every band is
 #: within the model's radiometric approximations (the turbidity estimated from the weather, the CIE sky),
-#: and clean truths show one of 0.2-0.5 %. Reported as negligible, not as what the model lacks.
+#: and clean truths show one of 0.2-0.5 %; so is a material under 1 % brighter or darker than its curve.
+#: Reported as negligible, not as what the model lacks.
 NEGLIGIBLE = {
     "pose_lag": lambda p, inst: abs(p["dt_s"]) * inst.line_rate_hz < 0.1,
     "gain": lambda p, inst: float(np.abs(spectral_values(p, "error", np.linspace(-1.0, 1.0, 201))).max()) < 0.01,
+    "material_scale": lambda p, inst: abs(p["factor"] - 1.0) < 0.01,
 }
 
 

@@ -41,7 +41,7 @@ def injected(truth: str) -> dict:
 
 # (truth, the parameters to check)
 SINGLE = [("stray_light", ["counts"]), ("gain", ["error"]), ("dark_drift", ["end"]),
-          ("defocus", ["sigma_px"]), ("pose_lag", ["dt_s"]), ("psf", ["sigma_px"])]
+          ("defocus", ["sigma_px"]), ("pose_lag", ["dt_s"]), ("psf", ["sigma_px"]), ("band_shift", ["d_lambda_nm"])]
 
 
 @pytest.mark.parametrize("name,keys", SINGLE, ids=[s[0] for s in SINGLE])
