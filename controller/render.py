@@ -36,7 +36,7 @@ from controller.products import instrument_of, mount_of, require_complete, site_
 from controller.records import Record, RecordError, read_record
 from sim import atmosphere as atmos
 from sim.pose import Pose
-from sim.render import TRUTH_IMAGES, RenderContext, SceneWorld, counts_lines, render_lines
+from sim.render import TRUTH_IMAGES, RenderContext, SceneWorld, counts_lines, counts_window, render_lines
 from sim.scene.config import SceneConfig
 from sim.sensor import SensorEffects, covariance_from_dark
 
@@ -130,6 +130,10 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
 
 # --- running it -----------------------------------------------------------------------------------------------
 
+#: Lines of raw counts made in one piece (PSF, noise, quantisation).
+COUNTS_BLOCK_LINES = 64
+
+
 def _chunks(ctx: RenderContext, workers: int, chunk_lines: int | None) -> list[list[int]]:
     open_ = np.flatnonzero(~np.asarray(ctx.shutter_closed, bool))
     # Small chunks keep both workers busy to the end and results streaming to disk (25 lines measured
@@ -182,7 +186,11 @@ def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str
              for k, (dtype, _) in TRUTH_IMAGES.items()}
     for k, (dtype, fill) in TRUTH_IMAGES.items():
         truth[k][:] = fill
+    raw = _create(out / "raw.hdr", L, S, B, np.uint16, description="microscene synthetic raw counts",
+                  bbl=None, **wl)
     chunks = _chunks(ctx, workers, chunk_lines)
+    blocks = [(lo, min(L, lo + COUNTS_BLOCK_LINES)) for lo in range(0, L, COUNTS_BLOCK_LINES)]
+    saturated_lines: list[int] = []
     t0 = time.perf_counter()
 
     def store(idx, part):
@@ -190,37 +198,62 @@ def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str
         for k in TRUTH_IMAGES:
             truth[k][idx, :, 0] = part[k]
 
+    def store_counts(lo, result):
+        counts, sat = result
+        raw[lo:lo + len(counts)] = counts
+        saturated_lines.extend((lo + np.flatnonzero(sat.any(axis=(1, 2)))).tolist())
+
     done = 0
     if workers <= 1 and not scheduler:
         for idx in chunks:
             store(idx, render_lines(ctx, idx))
             done += 1
             log(f"render: {done}/{len(chunks)} chunks")
+        t_render = time.perf_counter() - t0
+        for lo, hi in blocks:
+            store_counts(lo, counts_lines(ctx, rad, lo, hi))
     else:
         from dask.distributed import as_completed
 
+        # The counts of a block go to the workers as soon as the radiance they read (the block and the PSF's
+        # halo) is in, so the electronics run while the rest still renders instead of serially after it.
+        missing = ~np.asarray(ctx.shutter_closed, bool)  # radiance still to come (dark lines need none)
+        pending = list(blocks)
         client, cluster = _client(workers, scheduler)
         try:
             shipped = client.scatter(ctx, broadcast=True)
-            futures = {client.submit(render_lines, shipped, idx, pure=False): idx for idx in chunks}
-            for fut in as_completed(futures):
-                store(futures[fut], fut.result())
+            futures = {client.submit(render_lines, shipped, idx, pure=False): ("radiance", idx) for idx in chunks}
+            queue = as_completed(futures)
+
+            def submit_ready():
+                for lo, hi in [b for b in pending if not missing[slice(*counts_window(ctx, *b))].any()]:
+                    pending.remove((lo, hi))
+                    w0, w1 = counts_window(ctx, lo, hi)
+                    f = client.submit(counts_lines, shipped, np.array(rad[w0:w1]), lo, hi, w0, pure=False, priority=1)
+                    futures[f] = ("counts", lo)
+                    queue.add(f)
+
+            submit_ready()
+            t_render = 0.0 if not chunks else None
+            for fut in queue:
+                kind, key = futures.pop(fut)
+                if kind == "counts":
+                    store_counts(key, fut.result())
+                    continue
+                store(key, fut.result())
+                missing[key] = False
                 done += 1
                 log(f"render: {done}/{len(chunks)} chunks")
+                if done == len(chunks):
+                    t_render = time.perf_counter() - t0
+                submit_ready()
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
-    t_render = time.perf_counter() - t0
-    raw = _create(out / "raw.hdr", L, S, B, np.uint16, description="microscene synthetic raw counts",
-                  bbl=None, **wl)
-    saturated_lines = []
-    block = 64
-    for lo in range(0, L, block):
-        hi = min(L, lo + block)
-        counts, sat = counts_lines(ctx, rad, lo, hi)
-        raw[lo:hi] = counts
-        saturated_lines += (lo + np.flatnonzero(sat.any(axis=(1, 2)))).tolist()
+        if pending:
+            raise RuntimeError(f"render: counts of lines {pending[0]} never became ready")
+    saturated_lines.sort()
     for a in (rad, raw, *truth.values()):
         _flush(a)
     return {"render_s": t_render, "counts_s": time.perf_counter() - t0 - t_render, "chunks": len(chunks),

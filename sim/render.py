@@ -548,14 +548,16 @@ def _open_runs(closed: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
 
 
-def counts_lines(context: RenderContext, radiance, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+def counts_lines(context: RenderContext, radiance, lo: int, hi: int, first_line: int = 0
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Raw counts ``(hi - lo, samples, bands)`` uint16 of lines ``[lo, hi)`` and their saturation mask.
 
     ``radiance`` is the assembled scan radiance ``(lines, samples, bands)``,
-    or anything sliced by lines like it (an ENVI memmap): only lines
-    ``[lo - halo, hi + halo)`` are read. The PSF blurs each run of
-    open-shutter lines on its own (the shutter edge is an image edge,
-    mirrored as ``apply_psf`` does); dark lines get bias plus noise.
+    or anything sliced by lines like it (an ENVI memmap), its row 0 being line
+    ``first_line``: only lines ``[lo - halo, hi + halo)`` are read (see
+    :func:`counts_window`). The PSF blurs each run of open-shutter lines on its
+    own (the shutter edge is an image edge, mirrored as ``apply_psf`` does);
+    dark lines get bias plus noise.
     """
     inst, fx = context.instrument, context.effects
     if not 0 <= lo <= hi <= context.lines:
@@ -569,11 +571,11 @@ def counts_lines(context: RenderContext, radiance, lo: int, hi: int) -> tuple[np
             continue
         if halo:
             b0, b1 = max(a0 - halo, s0), min(a1 + halo, s1)
-            blurred = apply_psf(np.asarray(radiance[b0:b1], np.float64), inst.psf_sigma_x_px, inst.psf_sigma_y_px,
-                                fx.psf_size)
+            blurred = apply_psf(np.asarray(radiance[b0 - first_line:b1 - first_line], np.float64),
+                                inst.psf_sigma_x_px, inst.psf_sigma_y_px, fx.psf_size)
             block[a0 - lo : a1 - lo] = blurred[a0 - b0 : a1 - b0]
         else:
-            block[a0 - lo : a1 - lo] = radiance[a0:a1]
+            block[a0 - lo : a1 - lo] = radiance[a0 - first_line:a1 - first_line]
     lines = np.arange(lo, hi)
     noise = line_noise(lines, inst.pixels_per_line, context.covariance(), context.seed) if fx.noise else None
     bias = context.bias(lines)
@@ -583,6 +585,12 @@ def counts_lines(context: RenderContext, radiance, lo: int, hi: int) -> tuple[np
         counts[dark], saturated[dark] = dark_lines(int(dark.sum()), inst.pixels_per_line, bias[dark], inst.bit_depth,
                                                    None if noise is None else noise[dark])
     return counts, saturated
+
+
+def counts_window(context: RenderContext, lo: int, hi: int) -> tuple[int, int]:
+    """The lines ``[w0, w1)`` of radiance that :func:`counts_lines` reads for lines ``[lo, hi)``."""
+    halo = psf_halo_lines(context)
+    return max(0, lo - halo), min(context.lines, hi + halo)
 
 
 def render_scan(context: RenderContext, chunk_lines: int = 64) -> dict[str, np.ndarray]:
