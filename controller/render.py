@@ -229,7 +229,8 @@ def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str
                 for lo, hi in [b for b in pending if not missing[slice(*counts_window(ctx, *b))].any()]:
                     pending.remove((lo, hi))
                     w0, w1 = counts_window(ctx, lo, hi)
-                    f = client.submit(counts_lines, shipped, np.array(rad[w0:w1]), lo, hi, w0, pure=False, priority=1)
+                    block = client.scatter(np.array(rad[w0:w1]))  # as data, not inside the task graph
+                    f = client.submit(counts_lines, shipped, block, lo, hi, w0, pure=False, priority=1)
                     futures[f] = ("counts", lo)
                     queue.add(f)
 
