@@ -51,6 +51,10 @@ MIN_SIGMA = 5.0
 #: within the model's radiometric approximations (the turbidity estimated from the weather, the CIE sky),
 #: and clean truths show one of 0.2-0.5 %; so is a material under 1 % brighter or darker than its curve.
 #: Reported as negligible, not as what the model lacks.
+#: What the effects' intervals stand for (in loop.json and the report).
+CI_MEANING = ("95 % intervals from the noise (dark-line covariance, the model's sampling variance, the residual's "
+              "spatial correlation); they leave out the model's stated approximations, which can shift a fitted "
+              "size by a few per cent")
 NEGLIGIBLE = {
     "pose_lag": lambda p, inst: abs(p["dt_s"]) * inst.line_rate_hz < 0.1,
     "gain": lambda p, inst: float(np.abs(spectral_values(p, "error", np.linspace(-1.0, 1.0, 201))).max()) < 0.01,
@@ -169,14 +173,14 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     ctx = effects_context(rec, inst, model_ctx, material, names, range_m)
     noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
     candidates = [c for c in ALL if rerender or c != "sun_azimuth"]
-    hook = None
-    if rerender:
-        def hook(name, params):
-            from dataclasses import replace
-            site = replace(model_ctx.site, north_azimuth_deg=model_ctx.site.north_azimuth_deg + params["d_phi_deg"])
-            out = record / ".loop-rerender"
-            render.run(record, ctx=replace(model_ctx, site=site), out_name=out.name, log=None)
-            return np.asarray(envi.open_cube(out / "raw.hdr"), np.float64)
+    def rerendered(name, params):
+        from dataclasses import replace
+        site = replace(model_ctx.site, north_azimuth_deg=model_ctx.site.north_azimuth_deg + params["d_phi_deg"])
+        out = record / ".loop-rerender"
+        render.run(record, ctx=replace(model_ctx, site=site), out_name=out.name, log=None)
+        return np.asarray(envi.open_cube(out / "raw.hdr"), np.float64)
+
+    hook = rerendered if rerender else None
     # Fitted on the good bands (the bad ones carry no trustworthy signal, and cost 40 % of the work);
     # the open lines next to the shutter edge are left out: there the model mirrors its PSF where the
     # real optics see scene beyond the edge, an approximation rather than an effect.
@@ -212,7 +216,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     summary["diagnostics"]["negligible_effects"] = [
         {k: c[k] for k in ("round", "candidate", "params", "delta_bic")}
         for c in summary["diagnostics"]["candidates"] if c.get("negligible")]
-    loop = {"effects": summary["effects"], "unexplained": summary["unexplained"],
+    loop = {"effects": summary["effects"], "ci_meaning": CI_MEANING, "unexplained": summary["unexplained"],
             "error_before": err_before, "error_after": err_after,
             "chi2_dof_before": summary["chi2_dof_before"], "chi2_dof_after": summary["chi2_dof_after"],
             "metrics_before": metrics_before, "metrics_after": metrics_after,
@@ -239,14 +243,15 @@ def section_html(loop: dict) -> str:
     un = loop["unexplained"]
     b, a = loop["error_before"], loop["error_after"]
     ratio = a["rms"] / b["rms"] if b["rms"] else float("nan")
-    effects = ("<table><tr><th>effect</th><th>parameters</th><th>confidence interval</th><th>ΔBIC</th></tr>"
+    effects = ("<table><tr><th>effect</th><th>parameters</th><th>95 % interval (statistical)</th><th>ΔBIC</th></tr>"
                + "".join(rows) + "</table>") if rows else "<p>No effect of the library earns its parameters: nothing added.</p>"
     return (f"{effects}"
             f"<p><b>Unexplained residual:</b> {'yes — ' + html.escape(un['description']) if un['flag'] else 'none'}.</p>"
             f"<table><tr><th></th><th>RMS error [W m⁻² sr⁻¹ µm⁻¹]</th><th>mean bias</th><th>χ²/dof</th></tr>"
             f"<tr><td>before</td><td>{b['rms']:.4g}</td><td>{b['mean_bias']:.4g}</td><td>{loop['chi2_dof_before']:.3g}</td></tr>"
             f"<tr><td>after</td><td>{a['rms']:.4g}</td><td>{a['mean_bias']:.4g}</td><td>{loop['chi2_dof_after']:.3g}</td></tr>"
-            f"</table><p>After/before RMS: {ratio:.3f}.</p>")
+            f"</table><p>After/before RMS: {ratio:.3f}.</p><p><small>Intervals: {html.escape(loop.get('ci_meaning', CI_MEANING))}."
+            f"</small></p>")
 
 
 def add_report_section(record: Path, loop: dict) -> Path:
