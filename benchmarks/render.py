@@ -26,6 +26,7 @@ import os
 # against the other work, and the counts stage (correlated noise) ran 13x slower with them (7 s -> 95 s).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import contextlib  # noqa: E402
 import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -79,10 +80,8 @@ class PeakMemory:
         me = psutil.Process()
         total = me.memory_info().rss
         for child in me.children(recursive=True):
-            try:
+            with contextlib.suppress(psutil.Error):  # a child that ended meanwhile
                 total += child.memory_info().rss
-            except psutil.Error:
-                pass
         return total
 
     def _run(self):

@@ -34,7 +34,7 @@ import numpy as np
 from controller import clock
 from controller import records
 from controller.collection_config import CollectionConfig
-from controller.config import config_path, file_hash, load
+from controller.config import ConfigError, config_path, file_hash, load
 from controller.control_socket import ControlServer, default_socket_path
 from controller.engine import Outcome, RunEngine, Suspender, cancel_and_wait
 from controller.plans import CollectionContext, Devices, Refused, check_disk, collection_plan, make_safe
@@ -356,6 +356,30 @@ def build_devices(cfgs, addresses: dict) -> Devices:
                    LinkSpectrometer(cfgs.spectrometer, host=host, port=int(port)))
 
 
+def site_addresses(cfgs) -> dict:
+    """The real devices' addresses from ``configs/devices/*.toml`` (``build_devices``' shape); every one left
+    empty is named, with its file and key, in one error."""
+    folder = config_path("devices")
+    w = cfgs.weather
+    wanted = [("turntable.toml", "url", cfgs.turntable.url, "the Zaber stage's serial port"),
+              ("shutter.toml", "url", cfgs.shutter.url, "the SC10's serial port"),
+              ("spectrometer.toml", "host", cfgs.spectrometer.host, "the acquisition link's host"),
+              ("spectrometer.toml", "port", cfgs.spectrometer.port, "the acquisition link's TCP port")]
+    if w.transport == "rtu":
+        wanted.append(("weather.toml", "port", w.port, "the station's RS-485 serial port"))
+    else:
+        wanted += [("weather.toml", "host", w.host, "the Modbus TCP gateway's host"),
+                   ("weather.toml", "tcp_port", w.tcp_port, "the Modbus TCP gateway's port")]
+    empty = [(f, k, what) for f, k, v, what in wanted if v in ("", 0)]
+    if empty:
+        f, k, _ = empty[0]
+        raise ConfigError(folder / f, k, "empty: real hardware needs " + "; ".join(
+            f"{what} ({ff}: {kk})" for ff, kk, what in empty) + " (or run with --emulated)")
+    return {"turntable": cfgs.turntable.url, "shutter": cfgs.shutter.url,
+            "spectrometer": f"{cfgs.spectrometer.host}:{cfgs.spectrometer.port}",
+            "weather": {"rtu": w.port, "tcp": f"{w.host}:{w.tcp_port}"}}
+
+
 @contextlib.contextmanager
 def station(args):
     """(devices, emulators or None) for the command line's choice; the emulators stop on leaving."""
@@ -363,8 +387,8 @@ def station(args):
     if args.quick:
         cfgs = fair_weather(cfgs)
     if not args.emulated:
-        raise NotImplementedError("collecting from real hardware needs the device addresses in configs/devices/*.toml; "
-                                  "use --emulated")
+        yield build_devices(cfgs, site_addresses(cfgs)), None
+        return
     from drivers.emulators.launcher import start_all
 
     # One clock for the emulated world: the controller's stamps, the weather and the truth world's sun.
@@ -433,7 +457,7 @@ def main(args) -> int:
                     await ctl.stop()
 
             folder, outcome = asyncio.run(run())
-    except (NotImplementedError, RuntimeError, OSError, DeviceError, ValueError) as e:
+    except (RuntimeError, OSError, DeviceError, ValueError) as e:
         print(f"microscene collect: {e}", file=sys.stderr)
         return 2
     if folder is None:

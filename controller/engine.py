@@ -30,6 +30,7 @@ end of a run that did not succeed.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import enum
 import time
 from collections.abc import Awaitable, Callable, Generator
@@ -340,11 +341,9 @@ class RunEngine:
                     raise _Abort(f"suspended for {self.max_suspend_s:g} s during {self.phase} and the weather did "
                                  f"not clear ({self.tripped()})", suspender=self.tripped())
                 self._wake.clear()
-                try:
+                with contextlib.suppress(TimeoutError):  # a second at most: the clock is read again
                     async with asyncio.timeout(min(left, 1.0)):
                         await self._wake.wait()
-                except TimeoutError:
-                    pass
         finally:
             self.suspended_by = None
         entry["resumed"] = True

@@ -39,9 +39,9 @@ EDGE_LINES = 3
 #: stratified 3 x 3) reach 33 % of the local signal over tens to hundreds of pixels on clean truths, and up
 #: to 80 % in blobs of one to three pixels, but stand out of the noise by at most 2-5 sigma per band and
 #: pixel (whitened, RMS); the rock the model lacks differs by 74 % over ~40 pixels at 7 sigma
-#: (tests/e2e/rock_collection.toml). So an object is reported missing when it covers at least 2 x 2 pixels,
-#: differs from the scene it stands in by half the signal and stands out by 5 sigma; the rest stays in the
-#: residual (reported unexplained, with where it lives).
+#: (tests/e2e/test_loop_injection.py, the ROCK view of tests/e2e/conftest.py). So an object is reported
+#: missing when it covers at least 2 x 2 pixels, differs from the scene it stands in by half the signal and
+#: stands out by 5 sigma; the rest stays in the residual (reported unexplained, with where it lives).
 MIN_REL_GAIN = 0.02
 MIN_CONTRAST = 0.5
 MIN_AREA_PX = 4.0

@@ -57,7 +57,7 @@ def main(args) -> int:
         with collect.station(args) as (devices, _emus):
             ctl = collect.make_controller(args, devices)
             asyncio.run(serve(ctl, run_now=args.run_now, hold=args.hold))
-    except (NotImplementedError, RuntimeError, OSError, DeviceError) as e:
+    except (RuntimeError, OSError, DeviceError, ValueError) as e:
         print(f"microscene schedule: {e}", file=sys.stderr)
         return 2
     return 0

@@ -4,6 +4,7 @@ the address to the launcher, stop cleanly on SIGTERM / SIGINT."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 from collections.abc import Awaitable, Callable
 
@@ -17,11 +18,9 @@ async def tick_until(stop: asyncio.Event, tick: Callable[[], None], period_s: fl
     """Call ``tick`` (a device's motion, delays, ...) every ``period_s`` until ``stop`` is set."""
     while not stop.is_set():
         tick()
-        try:
+        with contextlib.suppress(TimeoutError):  # the tick period elapsed
             async with asyncio.timeout(period_s):
                 await stop.wait()
-        except TimeoutError:
-            pass
 
 
 def run_emulator(serve: Serve, state_name: str, conn) -> None:

@@ -14,6 +14,7 @@ host sees the gap). Faults: ``frame_drop=N`` drops every N-th line,
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 
 from ..config import SpectrometerConfig
@@ -129,11 +130,9 @@ class LineScanner:
             self.sent += 1
             self.last = i
             if w.transport.get_write_buffer_size() > 4 * frame_bytes:
-                try:
+                with contextlib.suppress(TimeoutError, ConnectionError):  # a slow reader loses lines, not the clock
                     async with asyncio.timeout(period):
                         await w.drain()
-                except (TimeoutError, ConnectionError):
-                    pass
 
 
 def serve(cfg: SpectrometerConfig, seed: int = 0, scene_source_factory: SceneSourceFactory | None = None):

@@ -18,6 +18,7 @@ they come (and is silence on the serial line).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import select
 import struct
@@ -156,11 +157,9 @@ def serve(cfg: WeatherConfig, regmap: RegisterMap, seed: int = 0):
                 if state.fault("weather")[0] == "drop":
                     for conn in list(tcp.active_connections.values()):
                         conn.close()
-                try:
+                with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(0.02):
                         await stop.wait()
-                except TimeoutError:
-                    pass
         finally:
             await tcp.shutdown()
             await rtu.shutdown()

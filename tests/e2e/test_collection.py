@@ -218,3 +218,42 @@ def test_sigkill_mid_scan_leaves_a_record_marked_incomplete_at_the_next_start(tm
     rec = records.read_record(killed)
     assert rec.complete is False and rec.manifest["stop"]["incomplete"] is True
     assert "next start" in rec.manifest["stop"]["reason"]
+
+
+def test_a_site_config_with_the_device_addresses_reaches_the_devices(emulators):
+    """What a site does: fill the addresses into configs/devices/*.toml. Here they are the emulators' own
+    pty and ports, written as a site would; the real drivers then find every device."""
+    from controller.collect import site_addresses
+    from controller.config import ConfigError
+
+    cfgs, emus = emulators
+    with pytest.raises(ConfigError, match=r"turntable\.toml: url: empty.*shutter\.toml: url.*weather\.toml: port"):
+        site_addresses(cfgs)
+    a = emus.addresses
+    host, _, port = a["spectrometer"].rpartition(":")
+    site = dataclasses.replace(
+        cfgs, turntable=dataclasses.replace(cfgs.turntable, url=a["turntable"]),
+        shutter=dataclasses.replace(cfgs.shutter, url=a["shutter"]),
+        spectrometer=dataclasses.replace(cfgs.spectrometer, host=host, port=int(port)),
+        weather=dataclasses.replace(cfgs.weather, port=a["weather"]["rtu"]))
+    devices = build_devices(site, site_addresses(site))
+
+    async def identities():
+        out = []
+        for dev in devices.all():
+            await dev.connect(timeout=5.0)
+            try:
+                out.append((await dev.identity(timeout=5.0)).kind)
+            finally:
+                await dev.close()
+        return out
+
+    assert asyncio.run(identities()) == ["turntable", "shutter", "weather", "spectrometer"]
+
+
+def test_collect_without_emulators_names_the_empty_addresses_in_one_line(tmp_path):
+    r = subprocess.run([*MS, "collect", "--quick", "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=60)
+    assert r.returncode == 2 and not list(tmp_path.iterdir())
+    (line,) = r.stderr.strip().splitlines()
+    assert "turntable.toml: url: empty" in line and "--emulated" in line and "Traceback" not in line

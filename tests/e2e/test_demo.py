@@ -18,7 +18,6 @@ from controller import envi
 from controller.records import read_record
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = ROOT / "tests" / "e2e" / "tiny_collection.toml"
 MS = [sys.executable, "-m", "controller.cli"]
 
 
@@ -27,9 +26,9 @@ def run(args, timeout=900):
 
 
 @pytest.fixture(scope="module")
-def clean_demo(tmp_path_factory):
+def clean_demo(tmp_path_factory, tiny_config):
     out = tmp_path_factory.mktemp("demo")
-    r = run(["demo", "--truth", str(ROOT / "configs/truth/clean.toml"), "--config", str(TINY), "--run-dir", str(out),
+    r = run(["demo", "--truth", str(ROOT / "configs/truth/clean.toml"), "--config", str(tiny_config), "--run-dir", str(out),
              "--seed", "2"])
     assert r.returncode == 0, r.stderr[-2000:]
     report = Path(r.stdout.strip().splitlines()[-1])
@@ -70,8 +69,8 @@ def test_clean_truth_agrees_within_noise_and_stated_approximations(clean_demo):
     assert np.sqrt((d ** 2).mean()) < 4.0 * np.sqrt((floor ** 2).mean())  # edges included
 
 
-def test_stray_light_truth_shows_only_in_open_lines(tmp_path):
-    r = run(["collect", "--emulated", "--quick", "--config", str(TINY), "--truth",
+def test_stray_light_truth_shows_only_in_open_lines(tmp_path, tiny_config):
+    r = run(["collect", "--emulated", "--quick", "--config", str(tiny_config), "--truth",
              str(ROOT / "configs/truth/only_stray_light.toml"), "--out", str(tmp_path), "--seed", "4"])
     assert r.returncode == 0, r.stderr[-2000:]
     rec_path = Path(r.stdout.strip().splitlines()[-1])

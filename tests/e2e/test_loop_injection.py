@@ -21,8 +21,6 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = ROOT / "tests" / "e2e" / "tiny_collection.toml"
-ROCK = ROOT / "tests" / "e2e" / "rock_collection.toml"
 MS = [sys.executable, "-m", "controller.cli"]
 
 
@@ -45,8 +43,8 @@ SINGLE = [("stray_light", ["counts"]), ("gain", ["error"]), ("dark_drift", ["end
 
 
 @pytest.mark.parametrize("name,keys", SINGLE, ids=[s[0] for s in SINGLE])
-def test_a_single_injected_effect_is_found_with_its_size(tmp_path, name, keys):
-    _, loop = demo(tmp_path, f"only_{name}", TINY)
+def test_a_single_injected_effect_is_found_with_its_size(tmp_path, tiny_config, name, keys):
+    _, loop = demo(tmp_path, f"only_{name}", tiny_config)
     found = {e["name"]: e for e in loop["effects"]}
     assert name in found, [e["name"] for e in loop["effects"]]
     want = injected(f"only_{name}")
@@ -57,14 +55,14 @@ def test_a_single_injected_effect_is_found_with_its_size(tmp_path, name, keys):
     assert loop["error_after"]["rms"] < loop["error_before"]["rms"]
 
 
-def test_the_rock_the_model_lacks_is_found_where_the_truth_put_it(tmp_path):
+def test_the_rock_the_model_lacks_is_found_where_the_truth_put_it(tmp_path, rock_config):
     """The truth world holds the scene's ``truth_only`` rock (thesis sec. 4.5); the loop must report a missing
     object over the pixels where the model, given the rock, would see it."""
     from controller import render
     from controller.records import read_record
     from sim.render import SceneWorld, render_lines
 
-    record, loop = demo(tmp_path, "only_missing_object", ROCK)
+    record, loop = demo(tmp_path, "only_missing_object", rock_config)
     rec = read_record(record)
     ctx = render.build_context(rec)
     with_rock = dataclasses.replace(ctx, world=SceneWorld(ctx.world.scene, seed=ctx.world.seed, include_truth_only=True))
