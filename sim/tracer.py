@@ -304,11 +304,11 @@ class Tracer:
         O, D, _ = self._surface_rays(points, normals, n_rays, rng)
         return D.reshape(len(points), n_rays, 3), self.trace(O, D)
 
-    def background_materials(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator
-                             ) -> tuple[np.ndarray, np.ndarray]:
+    def background_materials(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator,
+                             *, max_layers: int = 16) -> tuple[np.ndarray, np.ndarray]:
         """The rays of :meth:`background` (same draws) and only the material each one hits, (n, n_rays)
         int32, -1 for sky: all that L_b needs, without the hit attributes (normals, bump and texture
         maps) of the ~10^5 background rays a line casts."""
         O, D, _ = self._surface_rays(points, normals, n_rays, rng)
-        face, _, mat, _ = self._closest(O, D, 16)
+        face, _, mat, _ = self._closest(O, D, max_layers)
         return D.reshape(len(points), n_rays, 3), np.where(face >= 0, mat, -1).astype(np.int32).reshape(len(points), n_rays)
