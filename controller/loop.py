@@ -98,17 +98,21 @@ def model_toml(effects: list[dict], record: Path) -> str:
     return "\n".join(out) + "\n"
 
 
-def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np.ndarray, dict]:
-    """Per pixel, the variance [in units of the dark-line noise, per band] that the model's own Monte-Carlo
-    sampling (sub-pixel positions, sky rays) adds to the residual: the attribution weights each pixel by it.
+def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The error the model's own Monte-Carlo sampling (sub-pixel positions, sky rays) adds to the residual:
+    per pixel its variance ``s`` ``(lines, samples)`` [counts^2, mean over the good bands] and its band
+    covariance per unit of ``s`` ``(bands, bands)``; the attribution whitens each pixel for noise plus that.
 
     The dark lines say how noisy the sensor is, but not how the twin's finite sampling differs from the
     truth's (3 x 3 stratified against 4 x 4 regular sub-samples at high-contrast edges). A second render with
     other draws measures it: ``d = R1 - R2`` has twice one render's sampling variance, and the truth adds
-    about 9/16 of it again, so the residual carries ``(1 + 9/16) / 2 d^2`` beyond the noise."""
+    about 9/16 of it again, so the residual carries ``(1 + 9/16) / 2 d^2`` beyond the noise. Its band shape
+    is the difference of neighbouring materials' spectra, nothing like the noise's."""
     import dataclasses
     import os
     import shutil
+
+    from scipy import ndimage
 
     from controller import render
     from sim.sensor import apply_psf
@@ -120,21 +124,21 @@ def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np
     render.render_to(tmp, dataclasses.replace(model_ctx, seed=model_ctx.seed + 100_003), workers=os.cpu_count() or 1)
     r1 = np.asarray(envi.open_cube(record / "sim" / "radiance.hdr"), np.float64)
     r2 = np.asarray(envi.open_cube(tmp / "radiance.hdr"), np.float64)
-    closed = np.asarray(model_ctx.shutter_closed, bool)
-    gain = np.asarray(inst.gain, float)
-    cov = model_ctx.covariance()[np.ix_(bbl, bbl)]
-    wt = np.linalg.inv(np.linalg.cholesky(cov)).T
-    d = np.zeros(r1.shape[:2])
-    o = ~closed
-    diff = (apply_psf(r1[o], inst.psf_sigma_x_px, inst.psf_sigma_y_px, 7)
-            - apply_psf(r2[o], inst.psf_sigma_x_px, inst.psf_sigma_y_px, 7)) / gain
-    d[o] = ((diff[..., bbl] @ wt) ** 2).mean(axis=2) * (1 + 9 / 16) / 2
-    from scipy import ndimage
-
-    # One draw per pixel is a noisy estimate: pool it over the pixel's neighbours (edges share their fate).
-    d = ndimage.uniform_filter(d, size=3)
     shutil.rmtree(tmp, ignore_errors=True)
-    return d, {"median_sampling_variance": float(np.median(d[o])), "p90_sampling_variance": float(np.percentile(d[o], 90))}
+    o = ~np.asarray(model_ctx.shutter_closed, bool)
+    e = (apply_psf(r1[o], inst.psf_sigma_x_px, inst.psf_sigma_y_px, 7)
+         - apply_psf(r2[o], inst.psf_sigma_x_px, inst.psf_sigma_y_px, 7)) / np.asarray(inst.gain, float)
+    e *= np.sqrt((1 + 9 / 16) / 2)
+    flat = e.reshape(-1, e.shape[-1])
+    shape = flat.T @ flat / len(flat)  # zero mean: the difference of two draws of one render
+    unit = float(np.diag(shape)[bbl].mean())
+    s = np.zeros(r1.shape[:2])
+    s[o] = (e[..., bbl] ** 2).mean(axis=2)
+    # One draw per pixel is a noisy estimate: pool it over the pixel's neighbours (edges share their fate).
+    s = ndimage.uniform_filter(s, size=3)
+    noise = float(np.diag(model_ctx.covariance())[bbl].mean())
+    return s, shape / max(unit, 1e-12), {"median_sampling_variance": float(np.median(s[o]) / noise),
+                                         "p90_sampling_variance": float(np.percentile(s[o], 90) / noise)}
 
 
 def effects_context(rec, inst, model_ctx, material, names, range_m):
@@ -184,12 +188,12 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     # Fitted on the good bands (the bad ones carry no trustworthy signal, and cost 40 % of the work);
     # the open lines next to the shutter edge are left out: there the model mirrors its PSF where the
     # real optics see scene beyond the edge, an approximation rather than an effect.
-    v, sampling = sampling_variance(record, model_ctx, np.asarray(rec.bbl, bool), log)
+    v, v_shape, sampling = sampling_variance(record, model_ctx, np.asarray(rec.bbl, bool), log)
     log(f"loop: attributing the residual ({len(candidates)} candidate effects; the model's sampling adds a median "
         f"{sampling['median_sampling_variance']:.2f} x the noise variance per pixel)")
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
                        synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), edge_lines=EDGE_LINES,
-                       pixel_variance=v, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST, min_area_px=MIN_AREA_PX,
+                       pixel_variance=v, pixel_covariance=v_shape, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST, min_area_px=MIN_AREA_PX,
                        min_sigma=MIN_SIGMA,
                        negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst))
     out = record / "loop"

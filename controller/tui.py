@@ -122,12 +122,16 @@ class OperatorApp(App):
 
     async def poll(self) -> None:
         try:
-            self.status = await self.client.request("status")
+            status = await self.client.request("status")
             ql = await self.client.request("quicklook", width=QUICKLOOK_W, height=QUICKLOOK_H)
             events = await self.client.request("events", since=self.events_seq)
         except (OSError, CommandError) as e:
             self.sub_title = f"not connected to {self.socket_path}: {e}"
             return
+        if not self.default_screen.is_attached:
+            return  # the app closed while the requests were out: nothing left to draw on
+        # ``status`` and the panels change together (no await between), so what the app holds is what it shows.
+        self.status = status
         self.sub_title = str(self.socket_path)
         log = self.query_one("#events", RichLog)
         for ev in events:

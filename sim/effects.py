@@ -162,7 +162,7 @@ EFFECTS: dict[str, EffectSpec] = {s.name: s for s in (
                "radiance", {"sigma_px": "px at the last sample", "onset": "fraction of the line"},
                "blur growing toward the near field: sigma(s) = sigma_px * max(0, s/(S-1) - onset) / (1 - onset)"),
     EffectSpec("band_shift", {"d_lambda_nm": 0.0}, {"d_lambda_nm": (-10.0, 10.0)}, "radiance",
-               {"d_lambda_nm": "nm"}, "band centres off by d_lambda: L(lambda + d) ~ L + d dL/dlambda", linear=True),
+               {"d_lambda_nm": "nm"}, "band centres off by d_lambda: the bands read L(lambda + d), by cubic spline"),
     EffectSpec("noise", {"scale": 1.0}, {"scale": (1.0, 4.0)}, "counts", {"scale": "x declared sigma"},
                "band covariance scale^2 times the declared one (adds the difference; needs rng)"),
     EffectSpec("pose_lag", {"dt_s": 0.0}, {"dt_s": (-1.0, 1.0)}, "radiance", {"dt_s": "s"},
@@ -271,9 +271,24 @@ def _defocus(x, p, ctx, sl):
     return out
 
 
+@lru_cache(maxsize=32)
+def _shift_matrix(wavelength_nm: tuple, d_nm: float) -> np.ndarray:
+    """``(bands, bands)`` matrix of the not-a-knot cubic spline through band values read at ``centre + d``.
+
+    A first-order step (``L + d dL/dlambda``) misses the curvature of the spectrum (the red edge, the 760 nm
+    oxygen band): fitted to the truth world's bands re-integrated 2 nm off, it finds 2.3 nm, the spline 2.0.
+    The spline is not affine in ``d`` (the fit iterates). Bands past either end are extrapolated.
+    """
+    w = np.asarray(wavelength_nm)
+    return CubicSpline(w, np.eye(len(w)), axis=0)(w + d_nm)
+
+
 def _band_shift(x, p, ctx, sl, to_rad, from_rad):
+    d = float(p["d_lambda_nm"])
+    if d == 0 or len(ctx.wavelength_nm) < 4:
+        return x
     rad = to_rad(x)
-    return from_rad(rad + p["d_lambda_nm"] * np.gradient(rad, ctx.wavelength_nm, axis=2))
+    return from_rad(rad @ _shift_matrix(tuple(ctx.wavelength_nm.tolist()), d).T.astype(rad.dtype, copy=False))
 
 
 @lru_cache(maxsize=32)

@@ -44,8 +44,10 @@ class SensorEffects:
             raise ValueError(f"psf_size: {self.psf_size} must be odd")
 
 
-#: Independent random streams of one line (the second word of the seed sequence).
-STREAM_SUBPIXEL, STREAM_NOISE, STREAM_SKY = 1, 2, 3
+#: Independent random streams of one line (the second word of the seed sequence). The emulated truth world
+#: draws its sensor noise from a stream of its own: with the twin's (the demo gives both the same seed) the
+#: twin would repeat the truth's noise, the residual would lose it and every fit would be weighted wrongly.
+STREAM_SUBPIXEL, STREAM_NOISE, STREAM_SKY, STREAM_TRUTH_NOISE = 1, 2, 3, 4
 
 
 def line_rng(seed: int, stream: int, line_index: int) -> np.random.Generator:

@@ -46,7 +46,7 @@ from sim.effects import check_params, spectral_values
 from sim.instrument import Instrument
 from sim.pose import Mount, mount_pose
 from sim.render import RenderContext, SceneWorld, render_lines
-from sim.sensor import SensorEffects, correlated_noise, line_rng, STREAM_NOISE
+from sim.sensor import STREAM_TRUTH_NOISE, SensorEffects, correlated_noise, line_rng
 from sim.site import Site
 from sim.truth_profile import TruthProfile
 
@@ -256,7 +256,7 @@ class TruthWorld:
             wl = self.spec.instrument.band_center_nm
             a, b = spectral_values(self.drift, "start", wl), spectral_values(self.drift, "end", wl)
             bias = bias + a + t * (b - a)
-        rng = line_rng(self.spec.seed, STREAM_NOISE, index)
+        rng = line_rng(self.spec.seed, STREAM_TRUTH_NOISE, index)
         counts = bias + correlated_noise((self.samples, self.bands), self.covariance, rng)
         if shutter_open:
             counts = counts + self.radiance_line(true_angle_deg) * self.gain_factor / self.gain + self.stray

@@ -221,10 +221,9 @@ def _candidates(names, ctx: Context, used_open: np.ndarray, line_guess: float) -
 class _Problem:
     """The measured cube, the cube effects act on, the whitening and (without the synthetic's noise) a noise probe."""
 
-    def __init__(self, measured, synthetic, ctx, synthetic_noise, seed, pixel_variance=None):
+    def __init__(self, measured, synthetic, ctx, synthetic_noise, seed, pixel_variance=None, pixel_covariance=None):
         self.ctx = ctx
-        #: per-pixel weight 1 / sqrt(1 + v): v is the model's own sampling variance in noise units
-        self.pw = None if pixel_variance is None else 1.0 / np.sqrt(1.0 + np.asarray(pixel_variance, float))
+        self.pw = self.level = self.wts = None
         self.m = measured
         self.exact = synthetic_noise is not None
         self.noise = np.asarray(synthetic_noise, float) if self.exact else None
@@ -241,6 +240,12 @@ class _Problem:
         self.cov_resid = self.cov_resid * (n_dark - 1) / max(n_dark - bands_ - 2, 1)
         chol = np.linalg.cholesky(self.cov_resid)
         self.wt = np.ascontiguousarray(np.linalg.inv(chol).T)  # row vector r -> r @ wt is whitened
+        if pixel_variance is not None and pixel_covariance is None:
+            # the model's own variance with the noise's band shape: a per-pixel weight 1 / sqrt(1 + v)
+            self.pw = 1.0 / np.sqrt(1.0 + np.asarray(pixel_variance, float))
+        elif pixel_variance is not None:
+            self.level, self.wts = _whitening_levels(self.cov_resid, np.asarray(pixel_covariance, float),
+                                                     np.asarray(pixel_variance, float))
         lines, samples, bands = measured.shape
         self.bias = np.broadcast_to(ctx.bias_cube(lines), (lines, samples, bands)).astype(float)
         if not self.exact:
@@ -255,6 +260,14 @@ class _Problem:
     def white(self, cube, where=None) -> np.ndarray:
         """Whitened residuals: the dark-line band covariance, and per pixel the model's sampling variance.
         ``where``: the (lines, samples) mask that selected ``cube``'s rows, for a masked ``(n, bands)`` array."""
+        if self.wts is not None:
+            level = self.level if where is None else self.level[where]
+            w = np.empty(cube.shape)
+            for k, wt in enumerate(self.wts):
+                rows = level == k
+                if rows.any():
+                    w[rows] = cube[rows] @ wt
+            return w
         w = cube @ self.wt
         if self.pw is None:
             return w
@@ -273,6 +286,24 @@ class _Problem:
         w = self.white(self.m - self.model(chain))
         c, sd = self.correction(chain, mask)
         return float((w[mask] ** 2).sum() + c), sd, w
+
+
+def _whitening_levels(cov: np.ndarray, shape: np.ndarray, v: np.ndarray, levels: int = 24):
+    """Per-pixel whitening for the covariance ``cov + v[pixel] * shape``, with ``v`` binned into geometric levels.
+
+    ``cov``: ``(bands, bands)`` of the noise in the residual; ``shape``: ``(bands, bands)`` band covariance of the
+    model's own error per unit of ``v`` (``(lines, samples)``). Returns ``(level (lines, samples) int, [wt])``,
+    level 0 the noise alone. Neighbouring levels differ by a factor of about 1.5 in ``v``: weights, not fits,
+    depend on it.
+    """
+    pos = v[v > 0]
+    if pos.size == 0:
+        return np.zeros(v.shape, int), [np.linalg.inv(np.linalg.cholesky(cov)).T]
+    top = float(pos.max())
+    edges = np.geomspace(max(float(pos.min()), 1e-4 * top), top * (1 + 1e-9), levels + 1)
+    centres = np.concatenate([[0.0], np.sqrt(edges[:-1] * edges[1:])])
+    level = np.clip(np.searchsorted(edges, v, side="right"), 0, levels)
+    return level, [np.ascontiguousarray(np.linalg.inv(np.linalg.cholesky(cov + c * shape)).T) for c in centres]
 
 
 def _bounded_step(A: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -815,7 +846,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
               synthetic_noise=None, valid=None, bic_threshold: float = 10.0, min_chi2_gain: float = 0.002,
               max_effects: int = 6, rerender_step: dict | None = None,
               stop_at_noise: bool = True, bands=None, edge_lines: int = 0,
-              pixel_variance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0, min_area_px: float = 0.0,
+              pixel_variance=None, pixel_covariance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0, min_area_px: float = 0.0,
               min_sigma: float = 0.0, negligible=None) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
@@ -827,8 +858,11 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     noise [counts] the synthetic was rendered with (recommended: unbiased fits
     of blur and shifts). ``valid``: ``(lines, samples)`` pixels to use.
     ``min_chi2_gain``: an effect must lower chi2/dof by at least this much. ``pixel_variance``
-    ``(lines, samples)``: variance the model's own sampling adds per pixel, in units of the noise (the
-    whitening divides by ``sqrt(1 + v)``). Practical relevance on top of statistical significance:
+    ``(lines, samples)``: variance the model's own sampling adds per pixel; alone, in units of the noise (the
+    whitening divides by ``sqrt(1 + v)``), with ``pixel_covariance`` ``(bands, bands)`` [counts^2 per unit
+    of v] its band shape (each pixel whitened for ``noise + v * pixel_covariance``: the model's errors at
+    mixed pixels are spectra of their own, not noise-shaped, and a fit weighted as if they were is biased:
+    5 % gain found as 4.6 %). Practical relevance on top of statistical significance:
     ``min_rel_gain``, the fraction of the weighted residual an effect must explain; ``min_contrast``, the
     fraction of the local signal by which a missing object must differ from the scene it stands in, and
     ``min_area_px`` the pixels it must cover (resolved, not a sub-pixel edge), ``min_sigma`` the noise sigmas
@@ -878,7 +912,12 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
                                                       "sun_azimuth": linearise("sun_azimuth", rerender, step)})
     ctx_full = ctx
     ctx = ctx_full.select_bands(fit_bands)
-    prob = _Problem(m, s, ctx, synthetic_noise, seed, pixel_variance)
+    if pixel_covariance is not None:
+        pixel_covariance = np.asarray(pixel_covariance, float)
+        if pixel_covariance.shape != (m_full.shape[2],) * 2:
+            raise ValueError(f"pixel_covariance: shape {pixel_covariance.shape}, not ({m_full.shape[2]}, {m_full.shape[2]})")
+        pixel_covariance = pixel_covariance[np.ix_(fit_bands, fit_bands)]
+    prob = _Problem(m, s, ctx, synthetic_noise, seed, pixel_variance, pixel_covariance)
     bands = m.shape[2]
     cands = _candidates(candidates, ctx, valid, coreg["line_shift_px"])
     table = []

@@ -106,12 +106,19 @@ def test_psf_and_defocus_leave_the_dark_lines_and_defocus_the_far_field_alone():
     assert np.abs(dfc[:, -1] - psf[:, -1]).max() < 1e-3 * np.abs(psf[:, -1] - cube[:, -1]).max()
 
 
-def test_band_shift_is_exact_for_a_spectrum_linear_in_wavelength():
+def cubic_spectrum(wl):
+    """A spectrum cubic in wavelength [nm]: the band shift's spline reproduces it exactly."""
+    x = (np.asarray(wl) - 600.0) / 100.0
+    return 20.0 + 4.0 * x + 3.0 * x ** 2 - 1.5 * x ** 3
+
+
+def test_band_shift_is_exact_for_a_spectrum_cubic_in_wavelength():
     ctx = context()
     wl = ctx.wavelength_nm
-    rad = np.broadcast_to(2.0 + 0.01 * wl, (LINES, SAMPLES, BANDS)).copy()
+    rad = np.broadcast_to(cubic_spectrum(wl), (LINES, SAMPLES, BANDS)).copy()
     out = apply("band_shift", {"d_lambda_nm": 3.0}, rad, ctx, domain="radiance")
-    assert np.allclose(out[~ctx.shutter_closed], 2.0 + 0.01 * (wl + 3.0))
+    assert np.allclose(out[~ctx.shutter_closed], cubic_spectrum(wl + 3.0))
+    assert np.array_equal(out[ctx.shutter_closed], rad[ctx.shutter_closed])
 
 
 def test_pose_lag_shifts_along_lines():
@@ -186,13 +193,13 @@ def test_a_context_narrowed_to_some_bands_applies_the_same_effect_there(name):
               "dark_drift": {"start": 1.0, "end": 3.0, "end_p1": 1.0, "start_p2": 0.5},
               "band_shift": {"d_lambda_nm": 2.0}, "material_scale": {"material": "pine_top", "factor": 1.2},
               "psf": {"sigma_px": 0.8}}[name]
+    if name == "band_shift":  # the spline runs through the bands present: equal where both are exact
+        cube = np.where(ctx.shutter_closed[:, None, None], 100.0, 100.0 + cubic_spectrum(ctx.wavelength_nm) / ctx.gain)
     keep = np.array([1, 2, 3, 4])  # the end bands dropped: the Legendre variable must keep its span
     sub = ctx.select_bands(keep)
     assert sub.span_nm == (500.0, 750.0)
     full = apply(name, params, cube, ctx)[:, :, keep]
     part = apply(name, params, cube[:, :, keep], sub)
-    if name == "band_shift":  # the derivative is taken over the bands present: equal where neighbours are
-        full, part = full[:, :, 1:-1], part[:, :, 1:-1]
     assert np.allclose(full, part)
 
 

@@ -125,16 +125,30 @@ def test_specular_is_refused_with_its_reason(setup):
 
 
 def test_band_shift_moves_the_band_centres_of_the_truth(setup):
-    """The truth's bands centred d nm longer than declared: to first order L(lambda + d) = L + d dL/dlambda
-    (``sim.effects``' band_shift operator), and its good-band lists move with it."""
+    """The truth's bands, integrated from the fine spectrum with centres d nm longer than declared, are what
+    ``sim.effects``' band_shift operator predicts from the declared bands; a first-order step is not."""
+    from scipy import optimize
+
+    from sim.effects import Context, apply
+
     spec, clean = setup
     d = 2.0
     shifted = TruthWorld(replace(spec, profile=profile({"name": "band_shift", "params": {"d_lambda_nm": d}})))
-    a, b = clean.radiance_line(A0 + 3.0), shifted.radiance_line(A0 + 3.0)
+    a = np.stack([clean.radiance_line(A0 + 0.5 * k) for k in range(8)])
+    b = np.stack([shifted.radiance_line(A0 + 0.5 * k) for k in range(8)])
     wl = np.asarray(spec.instrument.band_center_nm)
-    predicted = d * np.gradient(a, wl, axis=-1)
-    change = b - a
-    big = np.abs(predicted) > 0.2 * np.abs(predicted).max()
-    assert big.sum() > 10
-    rel = np.abs(change[big] - predicted[big]) / np.abs(predicted[big])
-    assert np.median(rel) < 0.3 and np.corrcoef(change.ravel(), predicted.ravel())[0, 1] > 0.9
+    ctx = Context(shutter_closed=np.zeros(len(a), bool), bias=np.zeros(len(wl)), gain=np.ones(len(wl)),
+                  wavelength_nm=wl, line_rate_hz=spec.instrument.line_rate_hz)
+    inner = (Ellipsis, slice(1, -1))  # the end bands are extrapolated
+
+    def fitted(model):
+        """The shift whose prediction is closest to the truth's change (least squares)."""
+        return optimize.minimize_scalar(lambda x: np.sum((b - a - model(x))[inner] ** 2), bounds=(-10, 10),
+                                        method="bounded", options={"xatol": 1e-4}).x
+
+    spline = fitted(lambda x: apply("band_shift", {"d_lambda_nm": x}, a, ctx, domain="radiance") - a)
+    first_order = fitted(lambda x: x * np.gradient(a, wl, axis=-1))
+    assert spline == pytest.approx(d, rel=0.02)
+    assert abs(first_order - d) > 0.1 * d   # what a first-order operator would have reported
+    miss = np.linalg.norm((b - apply("band_shift", {"d_lambda_nm": d}, a, ctx, domain="radiance"))[inner])
+    assert miss < 0.2 * np.linalg.norm((b - a)[inner])  # sub-band structure (the O2 line) is what it misses

@@ -274,3 +274,27 @@ def test_a_negligible_effect_is_neither_selected_nor_applied():
     assert "pose_lag" not in names(result)
     marked = [c for c in result.diagnostics["candidates"] if c["candidate"] == "pose_lag" and c["negligible"]]
     assert marked and not marked[0]["chosen"]
+
+
+def test_the_models_own_error_at_mixed_pixels_is_whitened_with_its_band_shape():
+    """A twin that mixes the wrong fraction of the neighbouring material into its edge pixels (what finite
+    sub-pixel sampling does) has an error spectrum of its own there. Told its per-pixel variance and band
+    covariance, the fit of an injected gain is unbiased and chi2/dof is 1; left out, the gain is biased."""
+    ctx, clean, cov = scene()
+    mat = ctx.material
+    edge = (ndimage.morphological_gradient(np.clip(mat, 0, None), size=3) > 0) & ~ctx.shutter_closed[:, None]
+    wl = ctx.wavelength_nm
+    delta = ((8 + 45 / (1 + np.exp(-(wl - 710) / 15))) - (15 + 0.03 * (wl - 450))) / ctx.gain  # grass - soil
+    f = np.where(edge, np.random.default_rng(7).normal(0, 0.15, mat.shape), 0.0)
+    measured, synthetic, noise = collection(3, [("gain", {"error": 0.05})])
+    twin = synthetic + f[:, :, None] * delta
+    unit = float((delta ** 2).mean())
+    told = attribute(measured, twin, ctx, candidates=["gain"], synthetic_noise=noise,
+                     pixel_variance=np.where(edge, 0.15 ** 2 * unit, 0.0), pixel_covariance=np.outer(delta, delta) / unit)
+    blind = attribute(measured, twin, ctx, candidates=["gain"], synthetic_noise=noise)
+    assert told.effects[0]["params"]["error"] == pytest.approx(0.05, rel=0.02)
+    assert abs(told.chi2_dof_after - 1) < 0.05
+    assert abs(blind.effects[0]["params"]["error"] - 0.05) > 0.05 * 0.05 and blind.chi2_dof_after > 3
+    with pytest.raises(ValueError, match="pixel_covariance: shape"):
+        attribute(measured, twin, ctx, candidates=["gain"], pixel_variance=np.zeros(mat.shape),
+                  pixel_covariance=np.eye(3))
