@@ -84,6 +84,9 @@ class Context:
     #: (min, max) band centre [nm] the spectral shapes' Legendre variable spans; default this context's bands.
     #: A context narrowed to some bands (:meth:`select_bands`) keeps its parent's, so parameters mean the same.
     wavelength_span_nm: tuple | None = None
+    #: (lines,) the scan's line numbers, for a context that holds some of its lines only (:meth:`take_lines`):
+    #: the line variable of ``dark_drift``. None: 0, 1, 2, ...
+    line_index: np.ndarray | None = None
 
     def __post_init__(self):
         self.shutter_closed = np.asarray(self.shutter_closed, bool)
@@ -126,6 +129,23 @@ class Context:
                        lobe_spectrum=None if self.lobe_spectrum is None else np.asarray(self.lobe_spectrum)[idx],
                        noise_covariance=cov, wavelength_span_nm=self.span_nm,
                        linearisation={k: v[..., idx] for k, v in self.linearisation.items()})
+
+    @property
+    def lines(self) -> np.ndarray:
+        """The scan's line number of each line of this context."""
+        return np.arange(len(self.shutter_closed)) if self.line_index is None else np.asarray(self.line_index)
+
+    def take_lines(self, idx) -> "Context":
+        """This context on some of the scan's lines (increasing indices), each keeping its line number."""
+        idx = np.asarray(idx, int)
+
+        def cut(a):
+            return None if a is None else np.asarray(a)[idx]
+
+        return replace(self, shutter_closed=self.shutter_closed[idx], material=cut(self.material),
+                       bias=self.bias[idx] if self.bias.ndim == 2 else self.bias, lobe=cut(self.lobe),
+                       range_m=cut(self.range_m), linearisation={k: v[idx] for k, v in self.linearisation.items()},
+                       line_index=self.lines[idx])
 
     def material_index(self, material) -> int:
         if isinstance(material, str):
@@ -353,10 +373,11 @@ def _open_lines(ctx: Context) -> np.ndarray:
 
 
 def _dark_centres(ctx: Context) -> tuple[float, float]:
-    closed = ctx.shutter_closed
+    """Line numbers of the centres of the start and the end dark region."""
+    closed, lines = ctx.shutter_closed, ctx.lines
     open_ = np.flatnonzero(~closed)
-    start = np.flatnonzero(closed[: open_[0]]) if len(open_) else np.array([])
-    end = open_[-1] + 1 + np.flatnonzero(closed[open_[-1] + 1:]) if len(open_) else np.array([])
+    start = lines[: open_[0]][closed[: open_[0]]] if len(open_) else np.array([])
+    end = lines[open_[-1] + 1:][closed[open_[-1] + 1:]] if len(open_) else np.array([])
     if len(start) == 0 or len(end) == 0:
         raise ValueError("dark_drift: needs dark lines at both the start and the end of the scan")
     return float(start.mean()), float(end.mean())
@@ -385,7 +406,7 @@ def apply(name: str, params: Mapping, cube: np.ndarray, ctx: Context, *, domain:
         return out
     if name == "dark_drift":
         c0, c1 = _dark_centres(ctx)
-        t = (np.arange(cube.shape[0]) - c0) / (c1 - c0)
+        t = (ctx.lines - c0) / (c1 - c0)
         a, b = (spectral_values(p, k, ctx.wavelength_nm, ctx.span_nm) for k in ("start", "end"))
         return cube + (a + t[:, None] * (b - a))[:, None, :]
     bias = (np.broadcast_to(ctx.bias_cube(cube.shape[0]), (cube.shape[0], 1, cube.shape[2]))

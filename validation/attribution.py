@@ -22,6 +22,12 @@ Method (ANCHORS, "Finding what the model lacks"):
    gain of at least ``min_chi2_gain``); refit all chosen effects jointly;
    repeat until chi2/dof is within noise of 1 or nothing earns its place;
    then drop any chosen effect whose drop-one delta BIC no longer passes.
+   A large scan (over ``SCREEN_PX`` usable pixels) is searched forward on
+   blocks of whole lines with every dark line; the effects chosen there are
+   refitted jointly, and each tested again by drop-one delta BIC, on every
+   pixel, so what is reported is the whole scan's.
+   The model's own error (its finite sampling at mixed pixels), when given
+   per pixel with its band covariance, is added to the noise in the whitening.
    The honest sample size: with ``phi`` the chi2/dof left after the fit and
    ``A`` the correlation area (integrated autocorrelation along lines times
    along samples) of that residual, ``delta_bic = delta_SSR / (phi A) - k
@@ -435,6 +441,37 @@ def _joint(prob: _Problem, fits: list[_Fit], mask) -> list[_Fit]:
     return out
 
 
+#: Above this many usable open pixels the candidates are screened on blocks of whole lines spread over the
+#: scan (at least this many pixels, every dark line), and the effects chosen there are refitted and tested
+#: again (backward elimination) on every pixel: the forward rounds fit each candidate several times, and at the
+#: full panorama's size (1.3 M pixels) a tenth of them holds all the power they need.
+SCREEN_PX = 150_000
+SCREEN_BLOCK_LINES = 96
+#: Lines kept on each side of a screened block but left out of its fit: as far as an operator reaches along
+#: the lines (a pose lag of up to 20 lines at 20 Hz; the widest blur's kernel, 17), so the seams between
+#: blocks never enter a residual.
+SCREEN_MARGIN_LINES = 24
+
+
+def _screening(closed: np.ndarray, valid: np.ndarray):
+    """``(line indices to keep, (kept lines,) bool: fitted there)`` for screening, or None to use every line."""
+    target_px, block, margin = SCREEN_PX, SCREEN_BLOCK_LINES, SCREEN_MARGIN_LINES
+    open_idx = np.flatnonzero(~closed)
+    usable = int(valid[open_idx].sum()) if len(open_idx) else 0
+    if usable <= target_px:
+        return None
+    k = int(np.ceil(target_px / (usable / len(open_idx) * block)))
+    if k * (block + 2 * margin) > 0.5 * len(open_idx):
+        return None  # hardly less than the whole scan
+    a, b = int(open_idx[0]), int(open_idx[-1]) + 1
+    keep, fitted = closed.copy(), closed.copy()
+    for s0 in np.round(a + (np.arange(k) + 0.5) * (b - a) / k - block / 2).astype(int):  # centred in k equal parts
+        keep[max(a, s0 - margin):min(b, s0 + block + margin)] = True
+        fitted[s0:s0 + block] = True
+    idx = np.flatnonzero(keep)
+    return idx, fitted[idx]
+
+
 def _folds(shape, mask, block: int) -> list[np.ndarray]:
     li = (np.arange(shape[0]) // block)[:, None]
     si = (np.arange(shape[1]) // block)[None, :]
@@ -529,6 +566,14 @@ class _Selector:
             self.chain = [f.pair for f in self.fits]
         self._backward(mask)
         return self.fits, table
+
+    def refit(self, fits: list[_Fit], mask) -> list[_Fit]:
+        """The effects ``fits`` (chosen on another problem over the same scan) refitted jointly on ``mask`` of
+        this one, then backward elimination here."""
+        self.fits = _joint(self.prob, list(fits), mask) if fits else []
+        self.chain = [f.pair for f in self.fits]
+        self._backward(mask)
+        return self.fits
 
     def _backward(self, mask) -> None:
         """Drop-one delta BIC of each chosen effect (the others at their joint values); drop those that fail."""
@@ -929,7 +974,26 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     chi2_before = ssr_before / n_all
 
     used = valid.copy()
-    fits, t = selector.run(used)
+    screen = _screening(closed, valid)
+    if screen is not None:
+        keep, fitted = screen
+        sub_noise = None if synthetic_noise is None else synthetic_noise[keep]
+        sub_pv = None if pixel_variance is None else np.asarray(pixel_variance, float)[keep]
+        screener = _Selector(_Problem(m[keep], s[keep], ctx.take_lines(keep), sub_noise, seed, sub_pv,
+                                      pixel_covariance), cands, bic_threshold=bic_threshold,
+                             min_chi2_gain=min_chi2_gain, min_rel_gain=min_rel_gain, max_effects=max_effects,
+                             stop_at_noise=stop_at_noise, negligible=negligible)
+        diagnostics["screening"] = {"lines": int(len(keep)), "of_lines": int(len(closed)),
+                                    "fitted_lines": int(fitted.sum())}
+
+    def select(start=()):
+        """Forward selection and backward elimination (forward on the screening lines when there are any)."""
+        if screen is None:
+            return selector.run(used, start=start)
+        chosen, rows = screener.run(used[keep] & fitted[:, None], start=start)
+        return selector.refit(chosen, used), [{**row, "screened": True} for row in rows]
+
+    fits, t = select()
     table += t
     blobs = []
     if "missing_object" in candidates:
@@ -944,7 +1008,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
             blobs += found
             for b in found:
                 used &= ~ndimage.binary_dilation(b["mask"], iterations=2)
-            fits, t = selector.run(used, start=fits)
+            fits, t = select(start=fits)
             table += t
 
     chain = [f.pair for f in fits]

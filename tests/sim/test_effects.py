@@ -242,3 +242,16 @@ def test_bad_truth_profile_names_the_key():
         load_data({"name": "x", "effects": [{"name": "glare"}]}, TruthProfile)
     with pytest.raises(ConfigError, match=r"effects\[0\].material"):
         load_data({"name": "x", "effects": [{"name": "material_scale", "params": {"factor": 1.1}}]}, TruthProfile)
+
+
+@pytest.mark.parametrize("name,params", [("dark_drift", {"start": 1.0, "end": 6.0, "end_p1": 1.0}),
+                                         ("stray_light", {"counts": 5.0}), ("material_scale", {"material": "pine_top", "factor": 1.2})])
+def test_a_context_cut_to_some_lines_applies_the_same_effect_on_them(name, params):
+    """Every dark line and a block of open ones, as the attribution's screening cuts a scan: the lines keep
+    their numbers, so the drift between the dark regions is the same line for line."""
+    ctx = context()
+    cube = counts(ctx)
+    keep = np.r_[0:5, 12:22, LINES - 5:LINES]
+    part = apply(name, params, cube[keep], ctx.take_lines(keep))
+    assert np.allclose(part, apply(name, params, cube, ctx)[keep])
+    assert ctx.take_lines(keep).lines.tolist() == keep.tolist()

@@ -298,3 +298,26 @@ def test_the_models_own_error_at_mixed_pixels_is_whitened_with_its_band_shape():
     with pytest.raises(ValueError, match="pixel_covariance: shape"):
         attribute(measured, twin, ctx, candidates=["gain"], pixel_variance=np.zeros(mat.shape),
                   pixel_covariance=np.eye(3))
+
+
+def test_screening_on_blocks_of_lines_chooses_what_the_full_search_chooses(monkeypatch):
+    """Above ``SCREEN_PX`` usable pixels the forward search runs on blocks of whole lines (every dark line
+    kept, margins as far as the operators reach left out of the fit); the effects it chooses are refitted on
+    every pixel. It must end where the search over every pixel ends."""
+    from validation import attribution
+
+    measured, synthetic, noise = collection(21, [("stray_light", {"counts": 7.0}), ("psf", {"sigma_px": 0.8})])
+    ctx, _, _ = scene()
+    full = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    monkeypatch.setattr(attribution, "SCREEN_PX", 1000)
+    monkeypatch.setattr(attribution, "SCREEN_BLOCK_LINES", 24)
+    monkeypatch.setattr(attribution, "SCREEN_MARGIN_LINES", 8)
+    screened = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    assert screened.diagnostics["screening"] == {"lines": 2 * DARK + 40, "of_lines": LINES, "fitted_lines": 2 * DARK + 24}
+    assert "screening" not in full.diagnostics
+    got = {e["name"]: e["params"] for e in screened.effects}
+    assert set(got) == {e["name"] for e in full.effects} == {"stray_light", "psf"}
+    for e in full.effects:
+        for k, v in e["params"].items():
+            assert got[e["name"]][k] == pytest.approx(v, rel=1e-3, abs=1e-3), (e["name"], k)
+    assert screened.chi2_dof_after == pytest.approx(full.chi2_dof_after, rel=1e-3)
