@@ -34,7 +34,8 @@ def scene():
         mat[(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = 2
     mat[50:62, 36:45] = 3
     mat[closed] = -1
-    veg = 8 + 45 / (1 + np.exp(-(wl - 710) / 15))
+    # The red edge as bands 30 nm apart and about as wide see it (no band-integrated spectrum is sharper).
+    veg = 8 + 45 / (1 + np.exp(-(wl - 710) / 30))
     spectra = np.stack([veg, 15 + 0.03 * (wl - 450), 0.6 * veg + 3, 30 + 0 * wl])  # W m-2 sr-1 um-1
     tex = ndimage.gaussian_filter(rng.standard_normal((LINES, SAMPLES)), 1.5)
     texture = 1 + 0.25 * tex / tex.std()
