@@ -195,7 +195,9 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
                        synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), edge_lines=EDGE_LINES,
                        pixel_variance=v, pixel_covariance=v_shape, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST, min_area_px=MIN_AREA_PX,
                        min_sigma=MIN_SIGMA,
-                       negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst))
+                       negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst),
+                       bias_pixels=int(rec.shutter_closed[:np.flatnonzero(~rec.shutter_closed)[0]].sum())
+                       * inst.pixels_per_line)  # the twin's bias: the start dark region's mean (render.build_context)
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)

@@ -827,7 +827,9 @@ def _where(profile: np.ndarray, offset: int = 0) -> str:
     return f"{idx.min() + offset}-{idx.max() + offset}"
 
 
-def _unexplained(w_after, resid_after, chi2, ctx, valid, diag_after) -> dict:
+def _unexplained(w_after, resid_after, chi2, ctx, valid, diag_after, bias_cov_white=None) -> dict:
+    """``bias_cov_white``: ``(bands, bands)`` whitened covariance of the model's bias error, common to every
+    pixel (so the mean residual spectrum does not average it away)."""
     closed = ctx.shutter_closed
     bands = w_after.shape[2]
     open_valid = valid & ~closed[:, None]
@@ -835,7 +837,8 @@ def _unexplained(w_after, resid_after, chi2, ctx, valid, diag_after) -> dict:
     tol = max(0.02, 5.0 * math.sqrt(2.0 / n))
     wo = w_after[open_valid]
     mean_w = wo.mean(axis=0)
-    z2 = len(wo) * float(mean_w @ mean_w)
+    var = np.eye(bands) / max(len(wo), 1) + (0.0 if bias_cov_white is None else bias_cov_white)
+    z2 = float(mean_w @ np.linalg.solve(var, mean_w))
     z2_limit = stats.chi2.isf(1e-6, bands) * max(1.0, chi2)
     flag = chi2 > 1.0 + tol or z2 > z2_limit
     if not flag:
@@ -892,7 +895,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
               max_effects: int = 6, rerender_step: dict | None = None,
               stop_at_noise: bool = True, bands=None, edge_lines: int = 0,
               pixel_variance=None, pixel_covariance=None, min_rel_gain: float = 0.0, min_contrast: float = 0.0, min_area_px: float = 0.0,
-              min_sigma: float = 0.0, negligible=None) -> AttributionResult:
+              min_sigma: float = 0.0, negligible=None, bias_pixels: int | None = None) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
     ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
@@ -915,6 +918,8 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     ``negligible(name, params) -> bool``: a fit statistically significant but physically nothing (a pose
     lag of a hundredth of a line) is not chosen; it stays in the candidate table, marked. ``stop_at_noise``: stop as soon as chi2/dof is within 3 sigma of 1 (off:
     every candidate is fitted and must fail BIC / held-out blocks on its own).
+    ``bias_pixels``: how many dark pixels the model's bias was averaged from (with ``ctx.noise_covariance``):
+    that bias's error is common to every pixel, so the test for a mean residual spectrum allows for it.
     ``bands``: the bands to fit on (indices or a boolean mask, e.g. the good-band
     list; default all); the effects found are applied to every band of
     ``model_counts_after``. ``edge_lines``: open lines at each end of the open
@@ -1063,7 +1068,10 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     resid_before, resid_after = m - s, m - model_after
     diag_before = _diagnostics(resid_before, w_before, prob, ctx, valid)
     diag_after = _diagnostics(resid_after, w_after, prob, ctx, valid)
-    unexplained = _unexplained(w_after, resid_after, chi2_after, ctx, valid, diag_after)
+    bias_cov_white = None
+    if bias_pixels and ctx.noise_covariance is not None:
+        bias_cov_white = prob.wt.T @ np.asarray(ctx.noise_covariance, float) @ prob.wt / bias_pixels
+    unexplained = _unexplained(w_after, resid_after, chi2_after, ctx, valid, diag_after, bias_cov_white)
     cov = prob.cov_resid
     diagnostics.update({
         "before": diag_before, "after": diag_after, "candidates": table,

@@ -322,3 +322,22 @@ def test_screening_on_blocks_of_lines_chooses_what_the_full_search_chooses(monke
         for k, v in e["params"].items():
             assert got[e["name"]][k] == pytest.approx(v, rel=1e-3, abs=1e-3), (e["name"], k)
     assert screened.chi2_dof_after == pytest.approx(full.chi2_dof_after, rel=1e-3)
+
+
+def test_the_models_bias_error_is_not_taken_for_an_unexplained_mean_spectrum():
+    """The loop's twin takes its bias from the measured start dark lines: the mean of 8 x 48 noisy pixels,
+    off by a little in every band and the same for every pixel, so the mean residual over 3840 open pixels
+    does not average it away. Told how many pixels the bias came from, a clean truth is not flagged."""
+    from dataclasses import replace
+
+    ctx, clean, cov = scene()
+    flags = []
+    for seed in (61, 62, 63):
+        measured, synthetic, noise = collection(seed)
+        est = measured[:DARK].mean(axis=(0, 1))
+        twin, ctx_est = synthetic + (est - ctx.bias), replace(ctx, bias=est)
+        told = attribute(measured, twin, ctx_est, synthetic_noise=noise, bias_pixels=DARK * SAMPLES)
+        blind = attribute(measured, twin, ctx_est, synthetic_noise=noise)
+        assert not told.unexplained["flag"], told.unexplained["description"]
+        flags.append(blind.unexplained["flag"])
+    assert any(flags)  # without it, the bias's error reads as a residual spectrum
