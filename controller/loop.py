@@ -141,13 +141,23 @@ def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np
                                          "p90_sampling_variance": float(np.percentile(s[o], 90) / noise)}
 
 
-def effects_context(rec, inst, model_ctx, material, names, range_m):
+def effects_context(rec, inst, model_ctx, material, names, range_m, sim_dir: Path | None = None):
+    """The effect library's context for the record's twin; with ``sim_dir``, its mixed-pixel images (a twin
+    rendered before they existed has none: a material then covers its pixels all or nothing)."""
     from sim.effects import Context
 
+    mixed = {}
+    if sim_dir is not None and (sim_dir / "material2.hdr").exists():
+        mixed = {k: np.asarray(envi.open_cube(sim_dir / f"{k}.hdr"))[:, :, 0]
+                 for k in ("material_fraction", "material2", "material2_fraction")}
+        mixed["material2"] = mixed["material2"].astype(int)
+    psf = (inst.psf_sigma_x_px, inst.psf_sigma_y_px) if model_ctx.effects.psf else None
+    if mixed:  # the model's own light before its PSF: what a material's change scales
+        mixed["scene_radiance"] = np.asarray(envi.open_cube(sim_dir / "radiance.hdr"), np.float32)
     return Context(shutter_closed=rec.shutter_closed, bias=np.asarray(model_ctx.bias_counts, float),
                    gain=np.asarray(inst.gain, float), wavelength_nm=np.asarray(inst.band_center_nm, float),
                    line_rate_hz=inst.line_rate_hz, material=material, material_names=tuple(names),
-                   noise_covariance=model_ctx.covariance(), range_m=range_m)
+                   noise_covariance=model_ctx.covariance(), range_m=range_m, psf_sigma_px=psf, **mixed)
 
 
 def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> dict:
@@ -174,7 +184,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     range_m = np.asarray(envi.open_cube(record / "sim" / "range_m.hdr"))[:, :, 0].astype(float)
     truth = json.loads((record / "sim" / "truth.json").read_text())
     names = [truth["materials"][str(i)] for i in range(len(truth["materials"]))]
-    ctx = effects_context(rec, inst, model_ctx, material, names, range_m)
+    ctx = effects_context(rec, inst, model_ctx, material, names, range_m, record / "sim")
     noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
     candidates = [c for c in ALL if rerender or c != "sun_azimuth"]
     def rerendered(name, params):

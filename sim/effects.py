@@ -75,6 +75,17 @@ class Context:
     line_rate_hz: float = 20.0                 #: [Hz]
     material: np.ndarray | None = None         #: (lines, samples) int material index, < 0 none
     material_names: tuple = ()                 #: name of each material index
+    #: (lines, samples) share of each pixel's sub-samples on ``material``, and the next material and its share
+    #: (``sim.render`` truth images): a material's effect reaches the pixels it covers in part. None: all or none.
+    material_fraction: np.ndarray | None = None
+    material2: np.ndarray | None = None
+    material2_fraction: np.ndarray | None = None
+    #: (sigma_x, sigma_y) [px] of the optical PSF the model's counts already went through: a change made in
+    #: the scene (a material's brightness) spreads as the model's own light did. None: no PSF.
+    psf_sigma_px: tuple | None = None
+    #: (lines, samples, bands) [W m-2 sr-1 um-1] the model's radiance before its PSF (``sim/radiance``): a
+    #: material's change is its own sub-samples' light, scaled, then blurred, not its neighbours'.
+    scene_radiance: np.ndarray | None = None
     lobe: np.ndarray | None = None             #: (lines, samples) specular lobe geometry factor [0..1]
     lobe_spectrum: np.ndarray | None = None    #: (bands,) relative spectrum of the lobe, default flat
     noise_covariance: np.ndarray | None = None  #: (bands, bands) [counts^2], declared band covariance
@@ -128,6 +139,7 @@ class Context:
         return replace(self, bias=self.bias[..., idx], gain=self.gain[idx], wavelength_nm=self.wavelength_nm[idx],
                        lobe_spectrum=None if self.lobe_spectrum is None else np.asarray(self.lobe_spectrum)[idx],
                        noise_covariance=cov, wavelength_span_nm=self.span_nm,
+                       scene_radiance=None if self.scene_radiance is None else self.scene_radiance[..., idx],
                        linearisation={k: v[..., idx] for k, v in self.linearisation.items()})
 
     @property
@@ -143,6 +155,8 @@ class Context:
             return None if a is None else np.asarray(a)[idx]
 
         return replace(self, shutter_closed=self.shutter_closed[idx], material=cut(self.material),
+                       material_fraction=cut(self.material_fraction), material2=cut(self.material2),
+                       material2_fraction=cut(self.material2_fraction), scene_radiance=cut(self.scene_radiance),
                        bias=self.bias[idx] if self.bias.ndim == 2 else self.bias, lobe=cut(self.lobe),
                        range_m=cut(self.range_m), linearisation={k: v[idx] for k, v in self.linearisation.items()},
                        line_index=self.lines[idx])
@@ -329,13 +343,33 @@ def _pose_lag(x, p, ctx, sl):
     return (_lag_matrix(n, float(d)) @ x.reshape(n, -1)).reshape(x.shape)
 
 
-def _material_scale(x, p, ctx, sl):
+def material_weight(ctx: Context, material) -> np.ndarray:
+    """``(lines, samples)`` share of each pixel's sub-samples on ``material`` (``material_fraction``,
+    ``material2``); without fractions, 1 where it is the pixel's material."""
     if ctx.material is None:
         raise ValueError("material_scale: the context has no material image")
-    m = ctx.material[sl] == ctx.material_index(p["material"])
-    out = x.copy()
-    out[m] *= p["factor"]
-    return out
+    i = ctx.material_index(material)
+    if ctx.material_fraction is None:
+        return (ctx.material == i).astype(float)
+    w = np.where(ctx.material == i, ctx.material_fraction, 0.0)
+    if ctx.material2 is not None and ctx.material2_fraction is not None:
+        w = w + np.where(ctx.material2 == i, ctx.material2_fraction, 0.0)
+    return w
+
+
+def _material_scale(x, p, ctx, sl, to_rad, from_rad):
+    """With the model's pre-PSF radiance: ``x + (f - 1) PSF(w L)``, the material's own light scaled and blurred
+    as the model's was (exact but for the path radiance in front of it, which does not scale). Without it:
+    each pixel's signal scaled by its share ``w`` of the material (its neighbours' light too, once blurred)."""
+    w = material_weight(ctx, p["material"])[sl]
+    if ctx.scene_radiance is None:
+        return x * (1.0 + (p["factor"] - 1.0) * w)[:, :, None]
+    own = w[:, :, None] * np.asarray(ctx.scene_radiance, float)[sl]
+    if ctx.psf_sigma_px is not None:
+        from sim.sensor import apply_psf
+
+        own = apply_psf(own, *ctx.psf_sigma_px)
+    return x + from_rad((p["factor"] - 1.0) * own)
 
 
 def _specular(x, p, ctx, sl, to_rad, from_rad):
@@ -363,9 +397,9 @@ def _sun_azimuth(x, p, ctx, sl):
     return x + p["d_phi_deg"] * d[sl]
 
 
-_SIGNAL_OPS = {"psf": _psf, "defocus": _defocus, "pose_lag": _pose_lag, "material_scale": _material_scale,
-               "sun_azimuth": _sun_azimuth}
-_RADIANCE_OPS = {"band_shift": _band_shift, "specular": _specular, "missing_object": _missing_object}
+_SIGNAL_OPS = {"psf": _psf, "defocus": _defocus, "pose_lag": _pose_lag, "sun_azimuth": _sun_azimuth}
+_RADIANCE_OPS = {"band_shift": _band_shift, "specular": _specular, "missing_object": _missing_object,
+                 "material_scale": _material_scale}
 
 
 def _open_lines(ctx: Context) -> np.ndarray:

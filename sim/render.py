@@ -74,7 +74,9 @@ from sim.sun import solar_position_at_site, sun_direction_scene
 
 #: The truth images ``render_lines`` returns besides ``radiance``, and their fill where nothing was hit.
 TRUTH_IMAGES = {"material": (np.int16, -1), "object": (np.int16, -1), "shadow": (np.float32, 0.0),
-                "sky_view": (np.float32, np.nan), "range_m": (np.float32, np.nan)}
+                "sky_view": (np.float32, np.nan), "range_m": (np.float32, np.nan),
+                "material_fraction": (np.float32, 0.0), "material2": (np.int16, -1),
+                "material2_fraction": (np.float32, 0.0)}
 
 
 class WorldSpec(Protocol):
@@ -298,9 +300,12 @@ def _scan(ctx: RenderContext) -> _Scan:
 # --- one line ----------------------------------------------------------------------------------------------------
 
 
-def _mode(ids: np.ndarray) -> np.ndarray:
-    """Most frequent value along the last axis (ties: the first sub-sample's), vectorised."""
+def _mode(ids: np.ndarray, ignore: int | None = None) -> np.ndarray:
+    """Most frequent value along the last axis (ties: the first sub-sample's), vectorised; values ``ignore``
+    win only where nothing else is there."""
     votes = (ids[..., :, None] == ids[..., None, :]).sum(-1)
+    if ignore is not None:
+        votes = np.where(ids == ignore, -1, votes)
     return np.take_along_axis(ids, votes.argmax(-1)[..., None], -1)[..., 0]
 
 
@@ -501,7 +506,14 @@ def _render_line(scan: _Scan, ctx: RenderContext, line: int) -> dict[str, np.nda
     hit = hits.hit.reshape(samples, k)
     n_hit = hit.sum(1)
     some = n_hit > 0
-    out["material"] = np.where(some, _mode(np.where(hits.hit, hits.material, -1).reshape(samples, k)), -1)
+    ids = np.where(hits.hit, hits.material, -1).reshape(samples, k)
+    out["material"] = np.where(some, _mode(ids), -1)
+    # Mixed pixels: the share of the sub-samples on the pixel's material and on the next most frequent one.
+    first = out["material"][:, None]
+    out["material_fraction"] = np.where(first >= 0, ids == first, False).mean(1)
+    second = _mode(np.where(ids == first, -1, ids), ignore=-1)
+    out["material2"] = second
+    out["material2_fraction"] = np.where(second[:, None] >= 0, ids == second[:, None], False).mean(1)
     out["object"] = np.where(some, _mode(np.where(hits.hit, hits.object, -1).reshape(samples, k)), -1)
     div = np.maximum(n_hit, 1)
     out["shadow"] = np.where(hit, 1.0 - vis.reshape(samples, k), 0.0).sum(1) / div
@@ -514,7 +526,9 @@ def render_lines(context: RenderContext, line_indices) -> dict[str, np.ndarray]:
     """Radiance ``(n, samples, bands)`` float32 [W m-2 sr-1 um-1] and truth images ``(n, samples)`` of these lines.
 
     Truth images (``TRUTH_IMAGES``): ``material`` and ``object`` (the index
-    most sub-samples hit; -1 sky or dark), ``shadow`` (mean fraction of the
+    most sub-samples hit; -1 sky or dark), ``material_fraction`` (the share of
+    the sub-samples on ``material``), ``material2`` and ``material2_fraction``
+    (the next most frequent material, -1 none, and its share), ``shadow`` (mean fraction of the
     sun blocked over the hit sub-samples), ``sky_view`` (mean F) and
     ``range_m`` (mean range; NaN where nothing was hit). Shutter-closed lines
     see no scene: zero radiance and the fill values. Each line depends only on

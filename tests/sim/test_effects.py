@@ -255,3 +255,28 @@ def test_a_context_cut_to_some_lines_applies_the_same_effect_on_them(name, param
     part = apply(name, params, cube[keep], ctx.take_lines(keep))
     assert np.allclose(part, apply(name, params, cube, ctx)[keep])
     assert ctx.take_lines(keep).lines.tolist() == keep.tolist()
+
+
+def test_material_scale_scales_the_materials_own_light_then_blurs_it_as_the_model_did():
+    """A pine-top patch covering part of its edge pixels, next to a bright roof: the change is the patch's
+    own light (its share of each pixel's sub-samples) scaled and spread by the model's PSF; the roof's light
+    is never scaled, however close."""
+    from sim.sensor import apply_psf
+
+    ctx = context()
+    rad = np.zeros((LINES, SAMPLES, BANDS))
+    rad[:, :, :] = 10.0
+    rad[10:20, 15:20] = 80.0                                   # the roof, right of the patch
+    frac = np.zeros((LINES, SAMPLES))
+    frac[10:20, 5:15] = 1.0
+    frac[10:20, 14] = 0.5                                      # the patch's edge column is half pine top
+    ctx = Context(**{**{f.name: getattr(ctx, f.name) for f in ctx.__dataclass_fields__.values() if f.init},
+                     "material_fraction": np.where(ctx.material == 1, frac, 0.0), "psf_sigma_px": (0.87, 0.86),
+                     "scene_radiance": rad})
+    signal = apply_psf(rad, 0.87, 0.86)
+    out = apply("material_scale", {"material": "pine_top", "factor": 1.2}, signal, ctx, domain="radiance")
+    open_ = ~ctx.shutter_closed
+    want = signal + 0.2 * apply_psf(frac[:, :, None] * rad, 0.87, 0.86)
+    assert np.allclose(out[open_], want[open_])
+    assert np.allclose(out[12, 18], signal[12, 18])            # the roof, past the 7 x 7 kernel: unchanged
+    assert out[12, 15, 0] > signal[12, 15, 0]                  # next to the patch: its light spills in

@@ -176,6 +176,13 @@ def test_the_box_falls_in_the_lines_and_samples_a_hand_calculation_predicts(cont
     sample = int(np.floor((inst.scan_angle_start_deg - el) / ifov))
     assert whole["object"][line, sample] == 1
     assert whole["material"][line, sample] == MATERIALS.index("white_tarp")
+    assert whole["material_fraction"][line, sample] == 1.0 and whole["material2"][line, sample] == -1
+    # Mixed pixels: the two shares are parts of the sub-samples, the second never the first's material.
+    f1, f2 = whole["material_fraction"], whole["material2_fraction"]
+    assert np.all((f1 >= 0) & (f2 >= 0) & (f1 + f2 <= 1.0 + 1e-6))
+    assert np.all((whole["material2"] != whole["material"]) | (whole["material2"] < 0))
+    edge = (whole["object"] == 1) & (f1 < 1)
+    assert edge.any() and np.all(whole["material2"][edge & (f2 > 0)] >= 0)
     np.testing.assert_allclose(whole["range_m"][line, sample], np.hypot(np.hypot(dx, dy), dz), rtol=0.02)
     # Only pixels whose IFOV overlaps the box's angular extent may show it.
     lines, samples = np.nonzero(whole["object"] == 1)
