@@ -98,14 +98,14 @@ def model_toml(effects: list[dict], record: Path) -> str:
     return "\n".join(out) + "\n"
 
 
-def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np.ndarray, np.ndarray, dict]:
+def sampling_variance(record: Path, model_ctx, r1, bbl: np.ndarray, log) -> tuple[np.ndarray, np.ndarray, dict]:
     """The error the model's own Monte-Carlo sampling (sub-pixel positions, sky rays) adds to the residual:
     per pixel its variance ``s`` ``(lines, samples)`` [counts^2, mean over the good bands] and its band
     covariance per unit of ``s`` ``(bands, bands)``; the attribution whitens each pixel for noise plus that.
 
     The dark lines say how noisy the sensor is, but not how the twin's finite sampling differs from the
     truth's (3 x 3 stratified against 4 x 4 regular sub-samples at high-contrast edges). A second render with
-    other draws measures it: ``d = R1 - R2`` has twice one render's sampling variance, and the truth adds
+    other draws measures it (``r1``: the twin's radiance): ``d = R1 - R2`` has twice one render's sampling variance, and the truth adds
     about 9/16 of it again, so the residual carries ``(1 + 9/16) / 2 d^2`` beyond the noise. Its band shape
     is the difference of neighbouring materials' spectra, nothing like the noise's."""
     import dataclasses
@@ -122,7 +122,7 @@ def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np
     shutil.rmtree(tmp, ignore_errors=True)
     log("loop: re-rendering the twin with other sampling draws, to know the model's sampling noise")
     render.render_to(tmp, dataclasses.replace(model_ctx, seed=model_ctx.seed + 100_003), workers=os.cpu_count() or 1)
-    r1 = np.asarray(envi.open_cube(record / "sim" / "radiance.hdr"), np.float64)
+    r1 = np.asarray(r1, np.float64)
     r2 = np.asarray(envi.open_cube(tmp / "radiance.hdr"), np.float64)
     shutil.rmtree(tmp, ignore_errors=True)
     o = ~np.asarray(model_ctx.shutter_closed, bool)
@@ -141,23 +141,27 @@ def sampling_variance(record: Path, model_ctx, bbl: np.ndarray, log) -> tuple[np
                                          "p90_sampling_variance": float(np.percentile(s[o], 90) / noise)}
 
 
-def effects_context(rec, inst, model_ctx, material, names, range_m, sim_dir: Path | None = None):
-    """The effect library's context for the record's twin; with ``sim_dir``, its mixed-pixel images (a twin
-    rendered before they existed has none: a material then covers its pixels all or nothing)."""
+def effects_context(rec, inst, model_ctx, sim_dir: Path, radiance):
+    """The effect library's context for the record's twin: its truth images in ``sim_dir`` and its pre-PSF
+    ``radiance``, what a material's change scales. A twin rendered before the mixed-pixel images existed has
+    none: a material then covers its pixels all or nothing."""
     from sim.effects import Context
 
+    def image(name, dtype):
+        return np.asarray(envi.open_cube(sim_dir / f"{name}.hdr"))[:, :, 0].astype(dtype)
+
     mixed = {}
-    if sim_dir is not None and (sim_dir / "material2.hdr").exists():
-        mixed = {k: np.asarray(envi.open_cube(sim_dir / f"{k}.hdr"))[:, :, 0]
-                 for k in ("material_fraction", "material2", "material2_fraction")}
-        mixed["material2"] = mixed["material2"].astype(int)
+    if (sim_dir / "material2.hdr").exists():
+        mixed = {"material_fraction": image("material_fraction", float), "material2": image("material2", int),
+                 "material2_fraction": image("material2_fraction", float), "scene_radiance": radiance}
+    truth = json.loads((sim_dir / "truth.json").read_text())
+    names = tuple(truth["materials"][str(i)] for i in range(len(truth["materials"])))
     psf = (inst.psf_sigma_x_px, inst.psf_sigma_y_px) if model_ctx.effects.psf else None
-    if mixed:  # the model's own light before its PSF: what a material's change scales
-        mixed["scene_radiance"] = np.asarray(envi.open_cube(sim_dir / "radiance.hdr"), np.float32)
     return Context(shutter_closed=rec.shutter_closed, bias=np.asarray(model_ctx.bias_counts, float),
                    gain=np.asarray(inst.gain, float), wavelength_nm=np.asarray(inst.band_center_nm, float),
-                   line_rate_hz=inst.line_rate_hz, material=material, material_names=tuple(names),
-                   noise_covariance=model_ctx.covariance(), range_m=range_m, psf_sigma_px=psf, **mixed)
+                   line_rate_hz=inst.line_rate_hz, material=image("material", int), material_names=names,
+                   noise_covariance=model_ctx.covariance(), range_m=image("range_m", float), psf_sigma_px=psf,
+                   **mixed)
 
 
 def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> dict:
@@ -180,11 +184,8 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     model_ctx = render.build_context(rec)
     measured = np.asarray(rec.cube, np.float64)
     synthetic = np.asarray(envi.open_cube(record / "sim" / "raw.hdr"), np.float64)
-    material = np.asarray(envi.open_cube(record / "sim" / "material.hdr"))[:, :, 0].astype(int)
-    range_m = np.asarray(envi.open_cube(record / "sim" / "range_m.hdr"))[:, :, 0].astype(float)
-    truth = json.loads((record / "sim" / "truth.json").read_text())
-    names = [truth["materials"][str(i)] for i in range(len(truth["materials"]))]
-    ctx = effects_context(rec, inst, model_ctx, material, names, range_m, record / "sim")
+    twin_radiance = np.asarray(envi.open_cube(record / "sim" / "radiance.hdr"), np.float32)
+    ctx = effects_context(rec, inst, model_ctx, record / "sim", twin_radiance)
     noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
     candidates = [c for c in ALL if rerender or c != "sun_azimuth"]
     def rerendered(name, params):
@@ -198,7 +199,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     # Fitted on the good bands (the bad ones carry no trustworthy signal, and cost 40 % of the work);
     # the open lines next to the shutter edge are left out: there the model mirrors its PSF where the
     # real optics see scene beyond the edge, an approximation rather than an effect.
-    v, v_shape, sampling = sampling_variance(record, model_ctx, np.asarray(rec.bbl, bool), log)
+    v, v_shape, sampling = sampling_variance(record, model_ctx, twin_radiance, np.asarray(rec.bbl, bool), log)
     log(f"loop: attributing the residual ({len(candidates)} candidate effects; the model's sampling adds a median "
         f"{sampling['median_sampling_variance']:.2f} x the noise variance per pixel)")
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
@@ -206,8 +207,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
                        pixel_variance=v, pixel_covariance=v_shape, min_rel_gain=MIN_REL_GAIN, min_contrast=MIN_CONTRAST, min_area_px=MIN_AREA_PX,
                        min_sigma=MIN_SIGMA,
                        negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst),
-                       bias_pixels=int(rec.shutter_closed[:np.flatnonzero(~rec.shutter_closed)[0]].sum())
-                       * inst.pixels_per_line)  # the twin's bias: the start dark region's mean (render.build_context)
+                       bias_pixels=len(render.start_dark_lines(rec.shutter_closed)) * inst.pixels_per_line)
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)
@@ -226,8 +226,8 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     log("loop: re-running the validation metrics on the twin with the fitted effects")
     quick = rec.cube.shape[1] * rec.lines < 400_000
     metrics_after, _ = validate_pair(as_image(meas_rad[open_]), as_image(after_rad[open_]),
-                                     np.asarray(inst.band_center_nm), bbl, as_image(material[open_]),
-                                     dict(enumerate(names)), quick=quick, seed=seed)
+                                     np.asarray(inst.band_center_nm), bbl, as_image(ctx.material[open_]),
+                                     dict(enumerate(ctx.material_names)), quick=quick, seed=seed)
     summary = result.to_dict()
     summary["diagnostics"]["negligible_effects"] = [
         {k: c[k] for k in ("round", "candidate", "params", "delta_bic")}

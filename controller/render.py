@@ -96,6 +96,12 @@ def scene_config(rec: Record) -> SceneConfig:
     return load(Path(start.get("scene_config") or config_path("scenes", "microscene.toml")), SceneConfig)
 
 
+def start_dark_lines(closed: np.ndarray) -> np.ndarray:
+    """The dark lines before the first open one: the twin's bias is their mean (:func:`build_context`)."""
+    open_ = np.flatnonzero(~np.asarray(closed, bool))
+    return np.flatnonzero(closed[: open_[0]]) if len(open_) else np.array([], int)
+
+
 def build_context(rec: Record, *, seed: int | None = None, world=None, effects: SensorEffects | None = None,
                   sky_rays: int = 16) -> RenderContext:
     """The model's render context for a record: its poses, times, shutter, weather; the measured dark lines'
@@ -109,7 +115,7 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
         raise RecordError(rec.path / "lines.csv", "needs both open-shutter and dark lines to render a twin")
     atm = atmosphere_of(rec, site, rec.utc[int(open_[len(open_) // 2])])
     raw = rec.cube
-    start_dark = np.flatnonzero(closed[: open_[0]])
+    start_dark = start_dark_lines(closed)
     end_dark = open_[-1] + 1 + np.flatnonzero(closed[open_[-1] + 1:])
     regions = [np.asarray(raw[idx], float) for idx in (start_dark, end_dark) if len(idx) > 1]
     if not regions:

@@ -98,6 +98,8 @@ class Context:
     #: (lines,) the scan's line numbers, for a context that holds some of its lines only (:meth:`take_lines`):
     #: the line variable of ``dark_drift``. None: 0, 1, 2, ...
     line_index: np.ndarray | None = None
+    #: What an operator derives from this context alone (a material's blurred light), made once per context.
+    _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         self.shutter_closed = np.asarray(self.shutter_closed, bool)
@@ -361,14 +363,18 @@ def _material_scale(x, p, ctx, sl, to_rad, from_rad):
     """With the model's pre-PSF radiance: ``x + (f - 1) PSF(w L)``, the material's own light scaled and blurred
     as the model's was (exact but for the path radiance in front of it, which does not scale). Without it:
     each pixel's signal scaled by its share ``w`` of the material (its neighbours' light too, once blurred)."""
-    w = material_weight(ctx, p["material"])[sl]
     if ctx.scene_radiance is None:
+        w = material_weight(ctx, p["material"])[sl]
         return x * (1.0 + (p["factor"] - 1.0) * w)[:, :, None]
-    own = w[:, :, None] * np.asarray(ctx.scene_radiance, float)[sl]
-    if ctx.psf_sigma_px is not None:
-        from sim.sensor import apply_psf
+    key = ("material_light", ctx.material_index(p["material"]), sl.start, sl.stop)
+    own = ctx._derived.get(key)
+    if own is None:  # the fit asks for it at every trial factor: blurred once
+        own = material_weight(ctx, p["material"])[sl][:, :, None] * np.asarray(ctx.scene_radiance[sl], float)
+        if ctx.psf_sigma_px is not None:
+            from sim.sensor import apply_psf
 
-        own = apply_psf(own, *ctx.psf_sigma_px)
+            own = apply_psf(own, *ctx.psf_sigma_px)
+        ctx._derived = {key: own}  # one material at a time: a cube each
     return x + from_rad((p["factor"] - 1.0) * own)
 
 

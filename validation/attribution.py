@@ -229,7 +229,7 @@ class _Problem:
 
     def __init__(self, measured, synthetic, ctx, synthetic_noise, seed, pixel_variance=None, pixel_covariance=None):
         self.ctx = ctx
-        self.pw = self.level = self.wts = None
+        self.level = self.wts = None
         self.m = measured
         self.exact = synthetic_noise is not None
         self.noise = np.asarray(synthetic_noise, float) if self.exact else None
@@ -246,12 +246,9 @@ class _Problem:
         self.cov_resid = self.cov_resid * (n_dark - 1) / max(n_dark - bands_ - 2, 1)
         chol = np.linalg.cholesky(self.cov_resid)
         self.wt = np.ascontiguousarray(np.linalg.inv(chol).T)  # row vector r -> r @ wt is whitened
-        if pixel_variance is not None and pixel_covariance is None:
-            # the model's own variance with the noise's band shape: a per-pixel weight 1 / sqrt(1 + v)
-            self.pw = 1.0 / np.sqrt(1.0 + np.asarray(pixel_variance, float))
-        elif pixel_variance is not None:
-            self.level, self.wts = _whitening_levels(self.cov_resid, np.asarray(pixel_covariance, float),
-                                                     np.asarray(pixel_variance, float))
+        if pixel_variance is not None:  # without its band shape, the model's own error is taken noise-shaped
+            shape = self.cov_resid if pixel_covariance is None else np.asarray(pixel_covariance, float)
+            self.level, self.wts = _whitening_levels(self.cov_resid, shape, np.asarray(pixel_variance, float))
         lines, samples, bands = measured.shape
         self.bias = np.broadcast_to(ctx.bias_cube(lines), (lines, samples, bands)).astype(float)
         if not self.exact:
@@ -266,19 +263,15 @@ class _Problem:
     def white(self, cube, where=None) -> np.ndarray:
         """Whitened residuals: the dark-line band covariance, and per pixel the model's sampling variance.
         ``where``: the (lines, samples) mask that selected ``cube``'s rows, for a masked ``(n, bands)`` array."""
-        if self.wts is not None:
-            level = self.level if where is None else self.level[where]
-            w = np.empty(cube.shape)
-            for k, wt in enumerate(self.wts):
-                rows = level == k
-                if rows.any():
-                    w[rows] = cube[rows] @ wt
-            return w
-        w = cube @ self.wt
-        if self.pw is None:
-            return w
-        pw = self.pw if where is None else self.pw[where]
-        return w * pw.reshape(pw.shape + (1,) * (w.ndim - pw.ndim))
+        if self.wts is None:
+            return cube @ self.wt
+        level = self.level if where is None else self.level[where]
+        w = np.empty(cube.shape)
+        for k, wt in enumerate(self.wts):
+            rows = level == k
+            if rows.any():
+                w[rows] = cube[rows] @ wt
+        return w
 
     def correction(self, chain, mask) -> tuple[float, float]:
         """Expected change of the noise term and its standard deviation (0, 0 when exact or additive)."""
@@ -906,9 +899,9 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     noise [counts] the synthetic was rendered with (recommended: unbiased fits
     of blur and shifts). ``valid``: ``(lines, samples)`` pixels to use.
     ``min_chi2_gain``: an effect must lower chi2/dof by at least this much. ``pixel_variance``
-    ``(lines, samples)``: variance the model's own sampling adds per pixel; alone, in units of the noise (the
-    whitening divides by ``sqrt(1 + v)``), with ``pixel_covariance`` ``(bands, bands)`` [counts^2 per unit
-    of v] its band shape (each pixel whitened for ``noise + v * pixel_covariance``: the model's errors at
+    ``(lines, samples)``: variance the model's own sampling adds per pixel; alone, in units of the noise and
+    with its band shape, with ``pixel_covariance`` ``(bands, bands)`` [counts^2 per unit of v] its own band
+    shape (each pixel whitened for ``noise + v * pixel_covariance``: the model's errors at
     mixed pixels are spectra of their own, not noise-shaped, and a fit weighted as if they were is biased:
     5 % gain found as 4.6 %). Practical relevance on top of statistical significance:
     ``min_rel_gain``, the fraction of the weighted residual an effect must explain; ``min_contrast``, the
