@@ -53,7 +53,9 @@ class Hits:
 
 
 def _embree(vertices, faces):
-    s = rtcore_scene.EmbreeScene()
+    # Not Embree's robust mode (embreex's default): its watertight traversal costs 25-40 % of the ray rate
+    # here, and the cracks it closes let about 1 ray in 500 000 through a seam (measured on MISI's rays).
+    s = rtcore_scene.EmbreeScene(robust=False)
     TriangleMesh(s, np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.int32))
     return s
 
