@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -87,9 +88,13 @@ def _rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.nanmean(a ** 2)))
 
 
-def radiance_error(measured: np.ndarray, synthetic: np.ndarray, open_lines: np.ndarray, bbl: np.ndarray) -> dict:
-    """RMS difference [W m-2 sr-1 um-1] over the open-shutter lines and good bands, overall and per band."""
+def radiance_error(measured: np.ndarray, synthetic: np.ndarray, open_lines: np.ndarray, bbl: np.ndarray,
+                   valid: np.ndarray | None = None) -> dict:
+    """RMS difference [W m-2 sr-1 um-1] over the open-shutter lines and good bands, overall and per band;
+    ``valid`` ``(lines, samples)``: the pixels it is taken over (default all)."""
     d = (measured[open_lines] - synthetic[open_lines]).astype(np.float64)
+    if valid is not None:
+        d[~np.asarray(valid, bool)[open_lines]] = np.nan
     per_band = np.sqrt(np.nanmean(d ** 2, axis=(0, 1)))
     return {"rms": _rms(d[..., bbl]), "per_band": [None if not g else float(v) for v, g in zip(per_band, bbl)],
             "mean_bias": float(np.nanmean(d[..., bbl]))}
@@ -110,6 +115,31 @@ def model_toml(effects: list[dict], record: Path) -> str:
         out.append("params = { " + ", ".join(f"{k} = {float(v):.6g}" for k, v in params.items()) + " }")
         out.append("")
     return "\n".join(out) + "\n"
+
+
+#: How far a saturated pixel's misfit reaches: the model's PSF and the largest defocus blur its neighbours.
+SATURATION_MARGIN_PX = 2
+
+
+def unsaturated(measured: np.ndarray, synthetic: np.ndarray, bit_depth: int) -> np.ndarray:
+    """``(lines, samples)`` pixels at no band's ADC limit in either cube, nor beside one: a clipped pixel's
+    counts do not say its radiance, so its misfit is no model's error."""
+    from scipy import ndimage
+
+    top = 2 ** bit_depth - 1
+    clipped = (np.asarray(measured) >= top).any(axis=2) | (np.asarray(synthetic) >= top).any(axis=2)
+    return ~ndimage.binary_dilation(clipped, iterations=SATURATION_MARGIN_PX) if clipped.any() else ~clipped
+
+
+def write_objects(out: Path, effects: list[dict], objects: list, **wl) -> None:
+    """Each missing object's patch as ``out/objects/object_<i>.hdr``, named in its entry's ``params.patch``."""
+    from controller import object_files
+
+    shutil.rmtree(out / "objects", ignore_errors=True)
+    found = [e for e in effects if e["name"] == "missing_object"]
+    for i, (e, patch) in enumerate(zip(found, objects)):
+        e["params"]["patch"] = f"objects/object_{i}.hdr"
+        object_files.write(out / e["params"]["patch"], patch, **wl)
 
 
 @dataclass(frozen=True)
@@ -169,7 +199,6 @@ def _rerender(record: Path, model_ctx, seed: int) -> np.ndarray:
     """The twin's radiance rendered again with the draws of another seed."""
     import dataclasses
     import os
-    import shutil
 
     from controller import render
 
@@ -261,9 +290,11 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     samp = sampling_variance(record, model_ctx, twin_radiance, np.asarray(rec.bbl, bool), log)
     v, v_shape = samp.pixel_variance, samp.band_shape
     sampling = {"median_sampling_variance": samp.median_over_noise, "p90_sampling_variance": samp.p90_over_noise}
+    valid = unsaturated(measured, synthetic, inst.bit_depth)
     log(f"loop: attributing the residual ({len(candidates)} candidate effects; the model's sampling adds a median "
-        f"{samp.median_over_noise:.2f} x the noise variance per pixel)")
-    result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed,
+        f"{samp.median_over_noise:.2f} x the noise variance per pixel; {int((~valid).sum())} pixels at or beside "
+        f"the ADC's limit left out)")
+    result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed, valid=valid,
                        synthetic_noise=noise, bands=np.asarray(rec.bbl, bool), settings=search_settings(model_ctx),
                        pixel_variance=v, pixel_covariance=v_shape,
                        negligible=lambda name, p: name in NEGLIGIBLE and NEGLIGIBLE[name](p, inst),
@@ -280,8 +311,8 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     envi.write_cube(out / "calibrated.hdr", after_rad, description="calibrated twin with the fitted effects", **wl)
     open_ = ~closed
     bbl = rec.bbl
-    err_before = radiance_error(meas_rad, before_rad, open_, bbl)
-    err_after = radiance_error(meas_rad, after_rad, open_, bbl)
+    err_before = radiance_error(meas_rad, before_rad, open_, bbl, valid)
+    err_after = radiance_error(meas_rad, after_rad, open_, bbl, valid)
     metrics_before = json.loads((record / "validation" / "metrics.json").read_text())
     log("loop: re-running the validation metrics on the twin with the fitted effects")
     quick = rec.cube.shape[1] * rec.lines < 400_000
@@ -289,6 +320,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
                                      np.asarray(inst.band_center_nm), bbl, as_image(ctx.material[open_]),
                                      dict(enumerate(ctx.material_names)), quick=quick, seed=seed)
     summary = result.to_dict()
+    write_objects(out, summary["effects"], result.objects, **wl)
     summary["diagnostics"]["negligible_effects"] = [
         {k: c[k] for k in ("round", "candidate", "params", "delta_bic")}
         for c in summary["diagnostics"]["candidates"] if c.get("negligible")]
@@ -296,6 +328,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
             "error_before": err_before, "error_after": err_after,
             "error_floor": error_floor(model_ctx, samp, np.asarray(rec.bbl, bool)),
             "chi2_dof_before": summary["chi2_dof_before"], "chi2_dof_after": summary["chi2_dof_after"],
+            "saturated_px": int((~valid).sum()),
             "metrics_before": metrics_before, "metrics_after": metrics_after,
             "diagnostics": {**summary["diagnostics"], "sampling": sampling}, "wall_s": time.perf_counter() - t0}
     envi.write_text_atomic(out / "model.toml", model_toml(loop["effects"], record))

@@ -64,6 +64,7 @@ import numpy as np
 from scipy import ndimage, optimize, stats
 
 from sim.effects import EFFECTS, ORDER, Context, apply_all, linearise, material_weight, spectral_values
+from sim.object_patch import object_patch
 from sim.sensor import correlated_noise, covariance_from_dark
 from validation.jsonable import jsonable
 
@@ -105,6 +106,7 @@ class AttributionResult:
     chi2_dof_before: float
     chi2_dof_after: float
     diagnostics: dict = field(default_factory=dict)
+    objects: list = field(default_factory=list)  #: a sim.object_patch.ObjectPatch per missing_object entry
 
     def to_dict(self) -> dict:
         """Everything but the cube, JSON-able."""
@@ -1131,12 +1133,14 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     if noise_full is not None:
         model_full += noise_full
     patch_full = np.zeros(m_full.shape)
-    fills = []
+    fills, objects = [], []
+    signal_full = model_full - noise_full if noise_full is not None else model_full
+    above_full = signal_full - ctx_full.bias_cube(m_full.shape[0])
     for b in blobs:
-        fill = _blob_fill(b, m_full, model_full, model_full - noise_full if noise_full is not None else model_full,
-                          ctx_full)
+        fill = _blob_fill(b, m_full, model_full, signal_full, ctx_full)
         patch_full += fill["patch"]
         fills.append(fill)
+        objects.append(object_patch(fill["patch"], b["region"], above_full))
     model_after_full = model_full + patch_full
     model_after = model_after_full[:, :, fit_bands]
     w_after = prob.white(m - model_after)
@@ -1202,4 +1206,4 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     })
     return AttributionResult(effects=jsonable(effects), unexplained=jsonable(unexplained),
                              model_counts_after=model_after_full, chi2_dof_before=float(chi2_before),
-                             chi2_dof_after=float(chi2_after), diagnostics=jsonable(diagnostics))
+                             chi2_dof_after=float(chi2_after), diagnostics=jsonable(diagnostics), objects=objects)

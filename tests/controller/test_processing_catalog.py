@@ -315,3 +315,59 @@ def test_the_child_process_is_given_the_scheduler(tmp_path, monkeypatch):
     processing.subprocess_runner(tmp_path, scheduler="tcp://10.0.0.5:8786")
     processing.subprocess_runner(tmp_path)
     assert seen[0][-3:] == [str(tmp_path), "--scheduler", "tcp://10.0.0.5:8786"] and seen[1][-1] == str(tmp_path)
+
+
+def _object(line: float, sample: float, i: int) -> dict:
+    return {"name": "missing_object", "params": {"line": line, "sample": sample, "area_px": 40.0, "radius_px": 3.6,
+                                                 "patch": f"objects/object_{i}.hdr"},
+            "ci": {"line": [line - 3, line + 3], "sample": [sample - 3, sample + 3]}, "delta_bic": 5e4}
+
+
+def _write_patches(rec: Path, effects: list[dict], level: float) -> None:
+    import numpy as np
+
+    from controller import object_files
+    from sim.object_patch import ObjectPatch
+
+    for e in effects:
+        if e["name"] == "missing_object":
+            patch = ObjectPatch(int(e["params"]["line"]) - 3, int(e["params"]["sample"]) - 3,
+                                np.full((7, 7, 3), level, np.float32), np.array([100.0, 80.0, 60.0]))
+            object_files.write(rec / "loop" / e["params"]["patch"], patch, wavelength_nm=[450.0, 550.0, 650.0])
+
+
+def test_an_object_found_in_two_hours_is_promoted_with_its_patch_and_a_one_hour_blob_is_not(tmp_path):
+    hours = [[STRAY, _object(140.2, 208.1, 0), _object(83.0, 198.0, 1)], [STRAY, _object(139.4, 207.2, 0)]]
+    for h, effects in enumerate(hours):
+        rec = make_record(tmp_path, h, effects=effects)
+        _write_patches(rec, effects, level=10.0 + h)
+    catalog.sync(tmp_path)
+    site = tmp_path / "microscene"
+    model = site_model.learn(site, catalog.records(tmp_path))
+    objects = [e for e in model["effects"] if e["name"] == "missing_object"]
+    assert [e["object"] for e in objects] == ["L140S208"]
+    doc = tomllib.loads((site / site_model.SITE_MODEL).read_text())
+    ((entry, patch),) = site_model.objects_of(doc, site)
+    assert entry["patch"] == "objects/L140S208.hdr"
+    assert (patch.line0, patch.sample0) == (136, 204) and float(patch.counts.mean()) == 11.0  # the latest hour's
+    assert list(patch.scene_counts) == [100.0, 80.0, 60.0]
+
+
+def test_a_carried_object_the_loop_does_not_find_again_is_confirmed_not_demoted(tmp_path):
+    for h in range(2):
+        effects = [STRAY, _object(140.0 + 0.3 * h, 208.0, 0)]
+        _write_patches(make_record(tmp_path, h, effects=effects), effects, level=10.0)
+    site = tmp_path / "microscene"
+    catalog.sync(tmp_path)
+    site_model.learn(site, catalog.records(tmp_path))
+    for h in (2, 3):  # the twin carried both; the loop found nothing more
+        rec = make_record(tmp_path, h, effects=[])
+        (rec / "sim").mkdir()
+        (rec / "sim" / "site_model.json").write_text(json.dumps({"effects": [
+            {"name": "stray_light", "material": None, "params": {"counts": 6.8}},
+            {"name": "missing_object", "material": None, "object": "L140S208",
+             "params": {"line": 140.15, "sample": 208.0, "area_px": 40.0, "radius_px": 3.6}}]}))
+        catalog.sync(tmp_path)
+        model = site_model.learn(site, catalog.records(tmp_path))
+    assert sorted(e["name"] for e in model["effects"]) == ["missing_object", "stray_light"]
+    assert model["demoted"] == []
