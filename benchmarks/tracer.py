@@ -6,11 +6,12 @@ of the thesis's 1000 collection (zenith 53.32 deg, scene azimuth 68.07 deg),
 with leaves and needles transmitting. Sky rays: cosine-weighted rays from a
 subset of the primary hits. "Bare" is one embreex call on the same ray batch
 and the same scene arrays (INTERSECT with output=1 for primary, OCCLUDED for
-shadow and sky); ours adds NULL re-casts, maps, normals and transmission,
-and for shadow and sky rays also makes the rays from the points (bare gets
-them ready-made). Each pair is timed alternately after one warm-up call each,
-best of REPEAT. Prints name=value lines, the headline ratio_vs_bare (total bare time over
-total our time, all three kinds) last.
+shadow and sky); ours calls the same Embree library through ``sim.embree`` and
+adds NULL re-casts, maps, normals and transmission, and for shadow and sky
+rays also makes the rays from the points (bare gets them ready-made). Each
+pair is timed alternately after one warm-up call each, best of REPEAT. Prints
+name=value lines, the headline ratio_vs_bare (total bare time over total our
+time, all three kinds) last.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import resource
 import time
 
 import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
 
 from controller.config import config_path, load
 from sim.pose import look_direction
@@ -31,6 +34,13 @@ TRANSMITTING = {"conifer_needle": 0.2, "pine_top": 0.2, "deciduous_leaf": 0.4, "
 
 
 REPEAT = 7
+
+
+def _bare_embreex(scene):
+    """embreex on the scene's arrays, called directly (not in Embree's robust mode, as the tracer's own scene)."""
+    bare = rtcore_scene.EmbreeScene(robust=False)
+    TriangleMesh(bare, np.ascontiguousarray(scene.vertices, np.float32), np.ascontiguousarray(scene.faces, np.int32))
+    return bare
 
 
 def timed_pair(bare_fn, ours_fn, repeat=REPEAT):
@@ -61,7 +71,7 @@ def main():
     t = time.perf_counter()
     tracer = Tracer(scene, tau)
     bvh_s = time.perf_counter() - t
-    bare = tracer._full  # the same embreex scene on the same arrays, called directly
+    bare = _bare_embreex(scene)
     print(f"triangles={scene.n_triangles}")
     print(f"repeats={REPEAT}")
     print(f"build_s={build_s:.3f}")

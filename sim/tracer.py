@@ -1,22 +1,22 @@
-"""Ray tracing of a built :class:`~sim.scene.build.Scene` on embreex (Embree 4).
+"""Ray tracing of a built :class:`~sim.scene.build.Scene` on Embree 4 (``sim.embree``).
 
-Everything is batched over numpy arrays; the only Python loops are over
-*layers* (re-casts through NULL texels and transmissive facets), each on the
-rays still going. Facets are double-sided: returned normals face the ray.
+Each query is one numba call on a batch of float32 rays (``sim.tracer_kernels``):
+Embree ray by ray, then a pass over the hits for what the tracer needs there,
+layer by layer where rays go on; no Python loop runs per ray or per layer, and
+no batch is copied into or out of Python-level arrays. Facets are double-sided:
+returned normals face the ray.
 
-embreex facts this relies on: float32
-inputs only; ``tnear`` is 0, so re-cast origins are offset along the ray;
-no masks or filter functions, so see-through texels are re-cast from the hit
-point; ``OCCLUDED`` answers -1 where nothing was hit (with ``output=1`` it is
-garbage, so it is never asked for).
+What this relies on: rays are float32; ``tnear`` is 0, so re-cast origins are
+offset along the ray; no masks or filter functions, so see-through texels are
+re-cast from the hit point.
 
-Shadow and sky rays are walked hit by hit on the one scene, each layer one
-closest-hit query and one fused numba pass (``pass_layer``): an *opaque* face
-ends the ray, a see-through one multiplies its transmittance in (NULL texels
-pass). For shadow rays the see-through faces are those with a material map
-holding NULL texels and unmapped faces of transmitting materials; for sky
-rays only faces with NULL texels, and since those lie in a few objects, an
-any-hit query settles every sky ray that misses their boxes.
+Closest hits re-cast through NULL texels. Shadow and sky rays are walked hit by
+hit on the one scene (``walk_rays``): an *opaque* face ends the ray, a
+see-through one multiplies its transmittance in (NULL texels pass). For shadow
+rays the see-through faces are those with a material map holding NULL texels
+and unmapped faces of transmitting materials; for sky rays only faces with NULL
+texels, and since those lie in a few objects, an any-hit query settles every
+sky ray that misses their boxes.
 """
 
 from __future__ import annotations
@@ -24,12 +24,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from embreex import rtcore_scene
-from embreex.mesh_construction import TriangleMesh
 
+from sim.embree import TriangleScene
 from sim.scene.build import Scene
 from sim.scene.maps import MapStack
-from sim.tracer_kernels import hit_attributes, pass_layer, rays_meeting_boxes, resolve_materials, surface_rays
+from sim.tracer_kernels import closest_hits, hit_attributes, sky_free, surface_rays, unoccluded, walk_rays
 
 #: Transmittance below which a shadow ray counts as blocked.
 SHADOW_CUTOFF = 1e-3
@@ -50,20 +49,6 @@ class Hits:
     face: np.ndarray  # (n,) int32
     uv: np.ndarray  # (n, 2) float32
     texture_z: np.ndarray  # (n, K) float32 z-scores from texture maps, NaN where none
-
-
-def _embree(vertices, faces):
-    # Not Embree's robust mode (embreex's default): its watertight traversal costs 25-40 % of the ray rate
-    # here, and the cracks it closes let about 1 ray in 500 000 through a seam (measured on MISI's rays).
-    s = rtcore_scene.EmbreeScene(robust=False)
-    TriangleMesh(s, np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.int32))
-    return s
-
-
-def _offset(points):
-    """Origin offset [m] that clears float32 rounding at these coordinates (|x| + |y| + |z| bounds |p|)."""
-    a = np.abs(points)
-    return 1e-4 + 4e-7 * (a[:, 0] + a[:, 1] + a[:, 2])
 
 
 def cosine_directions(normals: np.ndarray, n_rays: int, rng: np.random.Generator) -> np.ndarray:
@@ -111,13 +96,13 @@ class Tracer:
         fmm = scene.face_material_map.astype(np.int64)
         see = np.where(fmm >= 0, map_see[np.clip(fmm, 0, None)] if len(map_see) else False,
                        tau[scene.face_material] > 0)
-        self._full = _embree(V, F)
+        self._embree = TriangleScene(V, F)
         # Shadow rays end at opaque faces and multiply through the see-through ones; sky rays end at any
         # non-NULL texel, so for them only faces with NULL texels are see-through.
         self._shadow_opaque = ~see
         holed = (fmm >= 0) & (map_see[np.clip(fmm, 0, None)] if len(map_see) else False)
         self._sky_opaque = ~holed
-        self._holed_lo = self._holed_hi = None
+        self._holed_lo = self._holed_hi = np.zeros((0, 3))
         if holed.any():
             # One box per object with holes, padded for float32 rounding: a ray missing them all misses every hole.
             objs = np.unique(scene.face_object[holed])
@@ -136,6 +121,9 @@ class Tracer:
         self._bmap = self._packed(scene.bump_maps, scene.face_bump_map)
         self._tmap = self._packed(scene.texture_maps, scene.face_texture_map)
         self._K = max(scene.texture_maps.max_bands, 1)
+        fm, data, off, shape, rep, tile, _ = self._mmap
+        self._maps = (self._faces, self._uv, self._fmat, fm, data, off, shape, rep, tile)  # as the kernels take them
+        self._no_transmission = np.zeros(nm)
 
     @staticmethod
     def _packed(ms: MapStack, face_map):
@@ -163,16 +151,6 @@ class Tracer:
         return T
 
     # -- closest hits -------------------------------------------------------
-    def _materials_at(self, face, bu, bv):
-        """Material index per hit face (material maps applied: -1 = NULL) and the UVs; face -1 = miss."""
-        n = len(face)
-        mat = np.empty(n, np.int32)
-        uv = np.empty((n, 2), np.float32)
-        fm, data, off, shape, rep, tile, _ = self._mmap
-        resolve_materials(np.ascontiguousarray(face, np.int32), bu, bv, self._faces, self._uv, self._fmat, fm,
-                          data, off, shape, rep, tile, mat, uv)
-        return mat, uv
-
     def trace(self, origins: np.ndarray, directions: np.ndarray, *, max_layers: int = 16) -> Hits:
         """Closest hits of rays (n, 3), (n, 3); unit directions expected. NULL texels are passed through."""
         O = np.ascontiguousarray(origins, np.float32)
@@ -181,28 +159,11 @@ class Tracer:
 
     def _closest(self, O, D, max_layers: int):
         """(face, t, material, uv) of the closest non-NULL hits of float32 rays (face -1: a miss)."""
-        r = self._full.run(O, D, output=1)
-        face = r["primID"]
-        t_tot = r["tfar"].astype(np.float64)
-        mat, uv = self._materials_at(face, r["u"], r["v"])
-        null = np.flatnonzero((mat < 0) & (face >= 0))
-        for layer in range(max_layers):
-            if not len(null):
-                break
-            # Re-cast the NULL hits from just beyond the hit point (tnear is 0).
-            P = O[null].astype(np.float64) + t_tot[null, None] * D[null]
-            eps = _offset(P)
-            Dn = D[null]
-            r = self._full.run((P + eps[:, None] * Dn).astype(np.float32), Dn, output=1)
-            f = r["primID"]
-            m, u = self._materials_at(f, r["u"], r["v"])
-            face[null], mat[null], uv[null] = f, m, u
-            t_tot[null] += eps + r["tfar"]
-            still = (m < 0) & (f >= 0)
-            if layer == max_layers - 1:
-                face[null[still]] = -1
-            null = null[still]
-        return face, t_tot, mat, uv
+        n = len(O)
+        face, t, mat, uv = np.empty(n, np.int32), np.empty(n), np.empty(n, np.int32), np.empty((n, 2), np.float32)
+        if n:
+            closest_hits(self._embree.handle, O, D, max_layers, *self._maps, face, t, mat, uv)
+        return face, t, mat, uv
 
     def _hits(self, O, D, face, t, mat, uv):
         n = len(face)
@@ -217,27 +178,6 @@ class Tracer:
                     group=grp, face=face, uv=uv, texture_z=tz)
 
     # -- shadow and sky rays ------------------------------------------------
-    def _walk(self, O, D, todo, out, opaque, factor, max_layers: int, first=None):
-        """Walk rays ``todo`` of (O, D) hit by hit through the scene, updating their ``out`` (see ``pass_layer``).
-
-        ``first`` is the closest-hit answer for all of (O, D) when the caller
-        already has it (the first layer). After ``max_layers`` layers, rays
-        still going count as blocked.
-        """
-        fm, data, off, shape, rep, tile, _ = self._mmap
-        Oc, Dc = O, D
-        for layer in range(max_layers):
-            if not len(todo):
-                return
-            r = first if layer == 0 and first is not None else self._full.run(Oc, Dc, output=1)
-            n = len(todo)
-            On, Dn, tn = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.int64)
-            m = pass_layer(r["primID"], r["u"], r["v"], r["tfar"], Oc, Dc, todo, out, opaque, factor,
-                           SHADOW_CUTOFF, self._faces, self._uv, self._fmat, fm, data, off, shape, rep, tile,
-                           On, Dn, tn)
-            todo, Oc, Dc = tn[:m], On[:m], Dn[:m]
-        out[todo] = 0.0
-
     @staticmethod
     def _surface_rays(points, normals, k, rng=None, sun=None):
         """Origins (float32) lifted off the surfaces, directions, and cos(normal, sun) for sun rays."""
@@ -270,10 +210,10 @@ class Tracer:
         # closest hit of a blocked ray is its first layer.
         out = np.ones(len(O))
         if len(O) and self._shadow_opaque.all():
-            out[self._full.run(O, D, query="OCCLUDED") != -1] = 0.0
+            unoccluded(self._embree.handle, O, D, out)
         elif len(O):
-            self._walk(O, D, np.arange(len(O)), out, self._shadow_opaque, self.transmittance, max_layers,
-                       first=self._full.run(O, D, output=1))
+            walk_rays(self._embree.handle, O, D, np.arange(len(O)), out, self._shadow_opaque, self.transmittance,
+                      SHADOW_CUTOFF, max_layers, *self._maps)
         vis[lit] = out
         return vis
 
@@ -287,14 +227,8 @@ class Tracer:
         O, D, _ = self._surface_rays(points, normals, n_rays, rng)
         free = np.ones(len(O))
         if len(O):
-            occluded = self._full.run(O, D, query="OCCLUDED") != -1
-            free[occluded] = 0.0
-            if self._holed_lo is not None:
-                # Only a ray that meets a holed object's box can have passed a NULL texel: walk those.
-                todo = rays_meeting_boxes(O, D, occluded, self._holed_lo, self._holed_hi)
-                free[todo] = 1.0
-                self._walk(O[todo], D[todo], todo, free, self._sky_opaque, np.zeros(len(self.scene.material_names)),
-                           max_layers)
+            sky_free(self._embree.handle, O, D, self._holed_lo, self._holed_hi, self._sky_opaque,
+                     self._no_transmission, SHADOW_CUTOFF, max_layers, *self._maps, free)
         return free.reshape(len(points), n_rays).mean(axis=1)
 
     def background(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator

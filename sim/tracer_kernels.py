@@ -1,8 +1,10 @@
-"""Per-hit attribute kernels of the tracer (numba): one fused pass over the hits.
+"""The tracer's kernels (numba): the ray queries fused with what happens at each hit, one pass over the rays.
 
 Kept apart from ``sim.tracer`` so the ray logic reads as numpy; these do the
-per-ray arithmetic (barycentric UVs, nearest-texel map lookups, normals facing
-the ray, bump perturbation) that would otherwise cost a dozen numpy passes.
+per-ray work (Embree queries through ``sim.embree``, re-casts through NULL
+texels and walks through see-through faces ray by ray, barycentric UVs,
+nearest-texel map lookups, normals facing the ray, bump perturbation) that
+would otherwise cost a Python round trip per layer and a dozen numpy passes.
 Map lookups follow :meth:`sim.scene.maps.MapStack.texel` exactly.
 """
 
@@ -10,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from sim.embree import intersect, occluded, ray_buffer
 
 
 @njit(cache=True, inline="always")
@@ -26,6 +30,19 @@ def _texel_index(k, u, v, offset, shape, repeat, tile):
     col = min(int(s * cols), cols - 1)
     row = min(int((1.0 - t) * rows), rows - 1)
     return offset[k] + (row * cols + col) * nb, nb
+
+
+@njit(cache=True)
+def cast(scene, O, D, prim_out, t_out, bu_out, bv_out):
+    """Closest hits of float32 rays: face (-1 for a miss), t (float32, inf for a miss) and barycentrics.
+
+    Only Embree here; what is looked up at the hits is another function's pass over them (a fused loop
+    ran the rays ~10 % slower, measured: the lookups' cache misses come between the traversals).
+    """
+    f, w = ray_buffer()
+    for i in range(O.shape[0]):
+        prim_out[i] = intersect(scene, f, w, O[i, 0], O[i, 1], O[i, 2], D[i, 0], D[i, 1], D[i, 2])
+        t_out[i], bu_out[i], bv_out[i] = f[8], f[15], f[16]
 
 
 @njit(cache=True)
@@ -55,33 +72,80 @@ def resolve_materials(prim, bu, bv, faces, uvs, face_material, face_mmap, mdata,
 
 
 @njit(cache=True)
-def pass_layer(prim, bu, bv, tfar, O, D, todo, out, opaque, factor, cutoff, faces, uvs, face_material, face_mmap,
-               mdata, moff, mshape, mrep, mtile, O_next, D_next, todo_next):
-    """One layer of the walk of rays ``todo`` through see-through faces; returns how many go on.
+def closest_hits(scene, O, D, max_layers, faces, uvs, face_material, face_mmap, mdata, moff, mshape, mrep, mtile,
+                 face_out, t_out, mat_out, uv_out):
+    """Closest non-NULL hit of each float32 ray: face (-1: a miss, or still NULL after ``max_layers``
+    re-casts), t [m] along the ray (float64, over the re-casts; inf for a miss), material and UV (0 for a miss).
 
-    Per ray (closest hit ``prim`` of origin ``O``, direction ``D``): a miss
-    leaves ``out[todo]`` as it is; an ``opaque`` face sets it to 0; a texel of
-    material m multiplies it by ``factor[m]`` (NULL texels pass with 1) and
-    sets it to 0 once it is at or below ``cutoff``. Rays that go on are
-    re-cast from just beyond the hit (tnear is 0) into the ``*_next`` arrays.
+    A NULL texel is re-cast from just beyond its hit point (tnear is 0), the point taken in float64,
+    layer by layer over the rays still on a NULL texel.
+    """
+    n = O.shape[0]
+    t32, bu, bv = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+    cast(scene, O, D, face_out, t32, bu, bv)
+    resolve_materials(face_out, bu, bv, faces, uvs, face_material, face_mmap, mdata, moff, mshape, mrep, mtile,
+                      mat_out, uv_out)
+    todo = np.flatnonzero((face_out >= 0) & (mat_out < 0))
+    t_out[:] = t32
+    for _ in range(max_layers):
+        m = todo.shape[0]
+        if m == 0:
+            return
+        Ob = np.empty((m, 3), np.float32)
+        Db = np.empty((m, 3), np.float32)
+        eps = np.empty(m)
+        for j in range(m):
+            i = todo[j]
+            t = t_out[i]
+            px = np.float64(O[i, 0]) + t * D[i, 0]
+            py = np.float64(O[i, 1]) + t * D[i, 1]
+            pz = np.float64(O[i, 2]) + t * D[i, 2]
+            eps[j] = 1e-4 + 4e-7 * (abs(px) + abs(py) + abs(pz))
+            Ob[j, 0], Ob[j, 1], Ob[j, 2] = px + eps[j] * D[i, 0], py + eps[j] * D[i, 1], pz + eps[j] * D[i, 2]
+            Db[j, 0], Db[j, 1], Db[j, 2] = D[i, 0], D[i, 1], D[i, 2]
+        pb, tb, ub, vb = np.empty(m, np.int32), np.empty(m, np.float32), np.empty(m, np.float32), \
+            np.empty(m, np.float32)
+        cast(scene, Ob, Db, pb, tb, ub, vb)
+        mb, uvb = np.empty(m, np.int32), np.empty((m, 2), np.float32)
+        resolve_materials(pb, ub, vb, faces, uvs, face_material, face_mmap, mdata, moff, mshape, mrep, mtile,
+                          mb, uvb)
+        for j in range(m):
+            i = todo[j]
+            face_out[i], mat_out[i], uv_out[i, 0], uv_out[i, 1] = pb[j], mb[j], uvb[j, 0], uvb[j, 1]
+            t_out[i] += eps[j] + tb[j]
+        todo = todo[(pb >= 0) & (mb < 0)]
+    for j in range(todo.shape[0]):
+        face_out[todo[j]] = -1
+
+
+@njit(cache=True)
+def pass_layer(prim, bu, bv, tfar, O, D, todo, out, opaque, factor, cutoff, faces, uvs, face_material, face_mmap,
+               mdata, moff, mshape, mrep, mtile, O_next, todo_next):
+    """One layer of the walk of rays ``todo`` (origins ``O``, hits ``prim``...) through see-through faces;
+    returns how many go on.
+
+    Per ray: a miss leaves ``out[todo]`` as it is; an ``opaque`` face sets it to 0; a texel of
+    material m multiplies it by ``factor[m]`` (NULL texels pass with 1) and sets it to 0 once it is at
+    or below ``cutoff``. Rays that go on are re-cast from just beyond the hit (tnear is 0) into
+    ``O_next``, ``todo_next``. ``D`` is every ray's direction, by ray index.
     """
     m = 0
-    for i in range(prim.shape[0]):
-        f = prim[i]
+    for k in range(prim.shape[0]):
+        f = prim[k]
         if f < 0:
             continue
-        j = todo[i]
+        j = todo[k]
         if opaque[f]:
             out[j] = 0.0
             continue
-        k = face_mmap[f]
-        if k >= 0:
-            w1, w2 = bu[i], bv[i]
+        km = face_mmap[f]
+        if km >= 0:
+            w1, w2 = bu[k], bv[k]
             w0 = 1.0 - w1 - w2
             a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
             u = w0 * uvs[a, 0] + w1 * uvs[b, 0] + w2 * uvs[c, 0]
             v = w0 * uvs[a, 1] + w1 * uvs[b, 1] + w2 * uvs[c, 1]
-            jt, nb = _texel_index(k, u, v, moff, mshape, mrep, mtile)
+            jt, nb = _texel_index(km, u, v, moff, mshape, mrep, mtile)
             mat = int(mdata[jt])
         else:
             mat = face_material[f]
@@ -90,42 +154,92 @@ def pass_layer(prim, bu, bv, tfar, O, D, todo, out, opaque, factor, cutoff, face
             if out[j] <= cutoff:
                 out[j] = 0.0
                 continue
-        t = tfar[i]
-        px, py, pz = O[i, 0] + t * D[i, 0], O[i, 1] + t * D[i, 1], O[i, 2] + t * D[i, 2]
+        t = tfar[k]
+        px, py, pz = O[k, 0] + t * D[j, 0], O[k, 1] + t * D[j, 1], O[k, 2] + t * D[j, 2]
         eps = 1e-4 + 4e-7 * (abs(px) + abs(py) + abs(pz))
-        O_next[m, 0], O_next[m, 1], O_next[m, 2] = px + eps * D[i, 0], py + eps * D[i, 1], pz + eps * D[i, 2]
-        D_next[m, 0], D_next[m, 1], D_next[m, 2] = D[i, 0], D[i, 1], D[i, 2]
+        O_next[m, 0], O_next[m, 1], O_next[m, 2] = px + eps * D[j, 0], py + eps * D[j, 1], pz + eps * D[j, 2]
         todo_next[m] = j
         m += 1
     return m
 
 
 @njit(cache=True)
-def rays_meeting_boxes(O, D, occluded, lo, hi):
-    """Indices of the ``occluded`` rays whose half-line meets any box ``lo``-``hi`` (nb, 3) (slab test)."""
-    idx = np.empty(O.shape[0], np.int64)
-    m = 0
+def walk_rays(scene, O, D, todo, out, opaque, factor, cutoff, max_layers, faces, uvs, face_material, face_mmap,
+              mdata, moff, mshape, mrep, mtile):
+    """Walk the float32 rays ``todo`` hit by hit, layer by layer (``pass_layer``), updating ``out``; after
+    ``max_layers`` layers, rays still going count as blocked (0)."""
+    n = todo.shape[0]
+    Oc = np.empty((n, 3), np.float32)
+    for j in range(n):
+        Oc[j, 0], Oc[j, 1], Oc[j, 2] = O[todo[j], 0], O[todo[j], 1], O[todo[j], 2]
+    Dc = np.empty((n, 3), np.float32)
+    prim, tf = np.empty(n, np.int32), np.empty(n, np.float32)
+    bu, bv = np.empty(n, np.float32), np.empty(n, np.float32)
+    On, tn = np.empty((n, 3), np.float32), np.empty(n, np.int64)
+    for _ in range(max_layers):
+        if n == 0:
+            return
+        for j in range(n):
+            Dc[j, 0], Dc[j, 1], Dc[j, 2] = D[todo[j], 0], D[todo[j], 1], D[todo[j], 2]
+        cast(scene, Oc[:n], Dc[:n], prim, tf, bu, bv)
+        n = pass_layer(prim[:n], bu, bv, tf, Oc, D, todo, out, opaque, factor, cutoff, faces, uvs, face_material,
+                       face_mmap, mdata, moff, mshape, mrep, mtile, On, tn)
+        Oc, On = On, Oc
+        todo = tn[:n].copy()
+    for j in range(n):
+        out[todo[j]] = 0.0
+
+
+@njit(cache=True)
+def unoccluded(scene, O, D, out):
+    """``out[i]`` = 0 where the float32 ray meets anything (an any-hit query)."""
+    f, w = ray_buffer()
     for i in range(O.shape[0]):
-        if not occluded[i]:
-            continue
-        for b in range(lo.shape[0]):
-            t0, t1 = 0.0, np.inf
-            for q in range(3):
-                o, d = np.float64(O[i, q]), np.float64(D[i, q])
-                if d == 0.0:
-                    if o < lo[b, q] or o > hi[b, q]:
-                        t0 = np.inf
-                        break
-                else:
-                    ta, tb = (lo[b, q] - o) / d, (hi[b, q] - o) / d
-                    if ta > tb:
-                        ta, tb = tb, ta
-                    t0, t1 = max(t0, ta), min(t1, tb)
-            if t0 <= t1:
-                idx[m] = i
+        if occluded(scene, f, w, O[i, 0], O[i, 1], O[i, 2], D[i, 0], D[i, 1], D[i, 2]):
+            out[i] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _meets_boxes(O, D, i, lo, hi):
+    """Whether the half-line of ray ``i`` meets any box ``lo``-``hi`` (nb, 3) (slab test)."""
+    for b in range(lo.shape[0]):
+        t0, t1 = 0.0, np.inf
+        for q in range(3):
+            o, d = np.float64(O[i, q]), np.float64(D[i, q])
+            if d == 0.0:
+                if o < lo[b, q] or o > hi[b, q]:
+                    t0 = np.inf
+                    break
+            else:
+                ta, tb = (lo[b, q] - o) / d, (hi[b, q] - o) / d
+                if ta > tb:
+                    ta, tb = tb, ta
+                t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 <= t1:
+            return True
+    return False
+
+
+@njit(cache=True)
+def sky_free(scene, O, D, lo, hi, opaque, factor, cutoff, max_layers, faces, uvs, face_material, face_mmap, mdata,
+             moff, mshape, mrep, mtile, out):
+    """1 where the float32 ray reaches the sky, else 0. An any-hit query settles each ray but the blocked
+    ones that meet a box ``lo``-``hi`` of the objects with NULL texels: only those can have passed a hole,
+    and they are walked (``walk_rays``, every non-NULL texel blocking: ``factor`` 0)."""
+    f, w = ray_buffer()
+    n = O.shape[0]
+    todo = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):
+        out[i] = 1.0
+        if occluded(scene, f, w, O[i, 0], O[i, 1], O[i, 2], D[i, 0], D[i, 1], D[i, 2]):
+            if _meets_boxes(O, D, i, lo, hi):
+                todo[m] = i
                 m += 1
-                break
-    return idx[:m]
+            else:
+                out[i] = 0.0
+    walk_rays(scene, O, D, todo[:m], out, opaque, factor, cutoff, max_layers, faces, uvs, face_material, face_mmap,
+              mdata, moff, mshape, mrep, mtile)
 
 
 @njit(cache=True)
