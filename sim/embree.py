@@ -14,7 +14,7 @@ kernels that call them be cached like any other.
 Layouts (``rtcore_ray.h``, 16-byte aligned): RTCRay is org xyz, tnear, dir xyz,
 time, tfar, mask, id, flags (12 x 4 bytes); RTCHit follows at float 12:
 Ng xyz, u, v, primID, geomID, instID (and instPrimID in builds with instance
-arrays). ``ray_buffer`` holds 32 floats, room for all of them.
+arrays). ``sim.tracer_kernels.ray_buffer`` holds 32 floats, room for all of them.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import os
 import embreex
 import llvmlite.binding as llvm
 import numpy as np
-from numba import njit, types
+from numba import types
 
 
 def _library() -> str:
@@ -110,40 +110,7 @@ class TriangleScene:
             self.handle = 0
 
 
-_intersect1 = types.ExternalFunction("rtcIntersect1", types.void(types.uint64, types.uint64, types.uint64))
-_occluded1 = types.ExternalFunction("rtcOccluded1", types.void(types.uint64, types.uint64, types.uint64))
-
-
-@njit(cache=True)
-def ray_buffer():
-    """An aligned RTCRayHit as float32 and uint32 views of the same 32 floats (one per kernel call)."""
-    raw = np.empty(36, np.float32)
-    off = ((16 - raw.ctypes.data % 16) % 16) // 4
-    f = raw[off:off + 32]
-    return f, f.view(np.uint32)
-
-
-@njit(cache=True, inline="always")
-def _set_ray(f, w, ox, oy, oz, dx, dy, dz):
-    f[0], f[1], f[2], f[3] = ox, oy, oz, 0.0
-    f[4], f[5], f[6], f[7] = dx, dy, dz, 0.0
-    f[8] = np.inf
-    w[9], w[10], w[11] = INVALID, 0, 0
-    for q in range(17, 21):
-        w[q] = INVALID
-
-
-@njit(cache=True, inline="always")
-def intersect(scene, f, w, ox, oy, oz, dx, dy, dz):
-    """Closest hit of one ray (tnear 0): its face, -1 for a miss; ``f[8]`` is then t, ``f[15]``, ``f[16]`` u, v."""
-    _set_ray(f, w, ox, oy, oz, dx, dy, dz)
-    _intersect1(scene, f.ctypes.data, 0)
-    return -1 if w[17] == INVALID else np.int64(w[17])
-
-
-@njit(cache=True, inline="always")
-def occluded(scene, f, w, ox, oy, oz, dx, dy, dz):
-    """Whether the ray (tnear 0, unbounded) meets anything (Embree sets tfar to -inf when it does)."""
-    _set_ray(f, w, ox, oy, oz, dx, dy, dz)
-    _occluded1(scene, f.ctypes.data, 0)
-    return f[8] < 0
+#: The two queries, as numba sees them (scene, RTCRayHit* or RTCRay*, args* = NULL); the kernels that call them
+#: live in ``sim.tracer_kernels``, whose cache numba keys on that file alone.
+intersect1 = types.ExternalFunction("rtcIntersect1", types.void(types.uint64, types.uint64, types.uint64))
+occluded1 = types.ExternalFunction("rtcOccluded1", types.void(types.uint64, types.uint64, types.uint64))

@@ -1,4 +1,4 @@
-"""The tracer's kernels (numba): the ray queries fused with what happens at each hit, one pass over the rays.
+"""The tracer's kernels (numba): Embree queries and what happens at the hits, each a pass over the rays.
 
 Kept apart from ``sim.tracer`` so the ray logic reads as numpy; these do the
 per-ray work (Embree queries through ``sim.embree``, re-casts through NULL
@@ -13,7 +13,42 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from sim.embree import intersect, occluded, ray_buffer
+from sim.embree import INVALID, intersect1, occluded1
+
+
+@njit(cache=True)
+def ray_buffer():
+    """An aligned RTCRayHit as float32 and uint32 views of the same 32 floats (one per kernel call)."""
+    raw = np.empty(36, np.float32)
+    off = ((16 - raw.ctypes.data % 16) % 16) // 4
+    f = raw[off:off + 32]
+    return f, f.view(np.uint32)
+
+
+@njit(cache=True, inline="always")
+def _set_ray(f, w, ox, oy, oz, dx, dy, dz):
+    f[0], f[1], f[2], f[3] = ox, oy, oz, 0.0
+    f[4], f[5], f[6], f[7] = dx, dy, dz, 0.0
+    f[8] = np.inf
+    w[9], w[10], w[11] = INVALID, 0, 0
+    for q in range(17, 21):
+        w[q] = INVALID
+
+
+@njit(cache=True, inline="always")
+def intersect(scene, f, w, ox, oy, oz, dx, dy, dz):
+    """Closest hit of one ray (tnear 0): its face, -1 for a miss; ``f[8]`` is then t, ``f[15]``, ``f[16]`` u, v."""
+    _set_ray(f, w, ox, oy, oz, dx, dy, dz)
+    intersect1(scene, f.ctypes.data, 0)
+    return -1 if w[17] == INVALID else np.int64(w[17])
+
+
+@njit(cache=True, inline="always")
+def occluded(scene, f, w, ox, oy, oz, dx, dy, dz):
+    """Whether the ray (tnear 0, unbounded) meets anything (Embree sets tfar to -inf when it does)."""
+    _set_ray(f, w, ox, oy, oz, dx, dy, dz)
+    occluded1(scene, f.ctypes.data, 0)
+    return f[8] < 0
 
 
 @njit(cache=True, inline="always")
@@ -37,7 +72,7 @@ def cast(scene, O, D, prim_out, t_out, bu_out, bv_out):
     """Closest hits of float32 rays: face (-1 for a miss), t (float32, inf for a miss) and barycentrics.
 
     Only Embree here; what is looked up at the hits is another function's pass over them (a fused loop
-    ran the rays ~10 % slower, measured: the lookups' cache misses come between the traversals).
+    ran the rays 10-20 % slower, measured: the lookups' cache misses come between the traversals).
     """
     f, w = ray_buffer()
     for i in range(O.shape[0]):
