@@ -158,7 +158,8 @@ class Tracer:
         return self._hits(O, D, *self._closest(O, D, max_layers))
 
     def _closest(self, O, D, max_layers: int):
-        """(face, t, material, uv) of the closest non-NULL hits of float32 rays (face -1: a miss)."""
+        """(face, t, material, uv) of the closest non-NULL hits of float32 rays (face -1: a miss, or NULL
+        texels all along; its material is then -1 too, int32)."""
         n = len(O)
         face, t, mat, uv = np.empty(n, np.int32), np.empty(n), np.empty(n, np.int32), np.empty((n, 2), np.float32)
         if n:
@@ -247,12 +248,9 @@ class Tracer:
         int32, -1 for sky: all that L_b needs, without the hit attributes (normals, bump and texture
         maps) of the ~10^5 background rays a line casts."""
         O, D, _ = self._surface_rays(points, normals, n_rays, rng)
-        face, _, mat, _ = self._closest(O, D, max_layers)
-        return (D.reshape(len(points), n_rays, 3),
-                np.where(face >= 0, mat, -1).astype(np.int32).reshape(len(points), n_rays))
+        return D.reshape(len(points), n_rays, 3), self._closest(O, D, max_layers)[2].reshape(len(points), n_rays)
 
     def first_materials(self, origins: np.ndarray, directions: np.ndarray, *, max_layers: int = 16) -> np.ndarray:
         """The material (int32, -1 for sky) of the first non-NULL texel each float32 ray meets."""
-        face, _, mat, _ = self._closest(np.ascontiguousarray(origins, np.float32),
-                                        np.ascontiguousarray(directions, np.float32), max_layers)
-        return np.where(face >= 0, mat, -1).astype(np.int32)
+        return self._closest(np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(directions, np.float32),
+                             max_layers)[2]
