@@ -104,8 +104,12 @@ class TriangleScene:
             raise RuntimeError(f"sim.embree: building the scene failed (RTCError {err})")
         self.handle = int(scene)
 
+    def __reduce__(self):
+        # The handle is an address in this process: a copy elsewhere would point at nothing.
+        raise TypeError("sim.embree.TriangleScene cannot be pickled; build it where it is traced")
+
     def __del__(self):
-        if getattr(self, "handle", 0):
+        if getattr(self, "handle", 0) and _lib is not None:  # _lib may be gone at interpreter exit
             _lib.rtcReleaseScene(self.handle)
             self.handle = 0
 
