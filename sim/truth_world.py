@@ -14,6 +14,15 @@ the model's:
   that fine panorama over the pixel's IFOV centred on the turntable's TRUE
   angle at that instant (piecewise-constant cells: exact for the fine grid),
   so a line is imaged where the table really was, not where the log says;
+- the sun follows each exposure's time: the panorama is rendered at the
+  spec's ``time_utc`` and again ``sun_step_s`` later with the same rays (so
+  their difference is the sun's motion, not sampling noise); a line exposed
+  ``t_s`` seconds after ``time_utc`` adds ``t_s / sun_step_s`` of that
+  change. A frozen sun made every clean record
+  darker than its twin, whose lines are lit at their own times: the scan
+  starts 5-20 s after the world's time, the sun then ~0.03-0.06 deg higher,
+  0.02 counts a second on the quick view's open lines (0.36 counts at 16 s,
+  what the closed loop took from the 7 counts of stray light);
 - the optics are applied per line to a stack of neighbouring lines made the
   same way: the instrument's Gaussian PSF (sampled at integer offsets and
   normalised, thesis Fig. 3.21) combined with any ``psf``/``defocus`` effect
@@ -104,12 +113,23 @@ class TruthSpec:
     #: sampling error, which no real scene has.
     subsamples: int = 8
     sky_rays: int = 4
+    #: The sun's motion (``TruthWorld.sun_rate``): the panorama rendered again ``sun_step_s`` after
+    #: ``time_utc``, the same draws at the same sampling (one ray a pixel at both times, 1 and 2 x 2 a pixel,
+    #: left 2.4 and 1.3 counts RMS of sampling error in a line 15 s on: its shadow edges flip whole pixels).
+    #: None: the scan's own length, with half a minute for the collection's preparation (exposures fall
+    #: inside the step, not beyond it).
+    sun_step_s: float | None = None
 
     def __post_init__(self):
         unsupported = [e.name for e in self.profile.effects if e.name not in SUPPORTED]
         if unsupported:
             raise ValueError(f"effects: the truth world does not inject {unsupported[0]!r} "
                              f"(it needs a lobe image); it injects {', '.join(SUPPORTED)}")
+
+    @property
+    def sun_step(self) -> float:
+        inst = self.instrument
+        return float(self.sun_step_s if self.sun_step_s is not None else inst.total_lines / inst.line_rate_hz + 30.0)
 
     def params(self, name: str) -> dict | None:
         """The merged parameters of effect ``name`` (several entries of one effect add up), or None."""
@@ -142,9 +162,9 @@ def _reflect(i: np.ndarray, n: int) -> np.ndarray:
 class TruthWorld:
     """A pre-rendered truth panorama and the per-exposure imaging of one line."""
 
-    def __init__(self, spec: TruthSpec, *, panorama: tuple[float, np.ndarray] | None = None, log=None):
-        """``panorama``: ``(a0, fine panorama)`` of another world (:attr:`fine_panorama`) with the same scene
-        effects and geometry, e.g. another profile's electronics and optics, instead of rendering it again."""
+    def __init__(self, spec: TruthSpec, *, panorama: tuple | None = None, log=None):
+        """``panorama``: :attr:`fine_panorama` of another world with the same scene effects and geometry, e.g.
+        another profile's electronics and optics, instead of rendering it again."""
         self.spec = spec
         inst = spec.instrument
         self.samples, self.bands = inst.pixels_per_line, inst.bands
@@ -171,11 +191,13 @@ class TruthWorld:
         margin = (self.half + 2) * self.ifov + abs(self.lag_deg)
         a0, a1 = sorted(spec.angle_range_deg)
         self.a0 = a0 - margin
-        n_fine = int(np.ceil((a1 + margin - self.a0) / self.fine))
+        self.span_deg = a1 + margin - self.a0
         if panorama is None:
-            self.panorama = self._prerender(n_fine, log)       # (n_fine, samples, bands) radiance
+            self.panorama = self._prerender(0.0, log)                  # (n_fine, samples, bands) radiance
+            step = spec.sun_step
+            self.sun_rate = (self._prerender(step, log) - self.panorama) / np.float32(step)
         else:
-            self.a0, self.panorama = panorama
+            self.a0, self.panorama, self.sun_rate = panorama
             if self.panorama.shape[1:] != (self.samples, self.bands):
                 raise ValueError(f"panorama: {self.panorama.shape[1:]} samples x bands, this spec images "
                                  f"{(self.samples, self.bands)}")
@@ -194,13 +216,16 @@ class TruthWorld:
                              inst.dark_lines_start + inst.lines_per_scan + (inst.dark_lines_end - 1) / 2.0)
 
     @property
-    def fine_panorama(self) -> tuple[float, np.ndarray]:
-        """``(angle of the first fine cell's start [deg], panorama (n_fine, samples, bands))``."""
-        return self.a0, self.panorama
+    def fine_panorama(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(angle of the first fine cell's start [deg], panorama (n_fine, samples, bands), sun_rate)``;
+        ``sun_rate``: the panorama's change [radiance per s] with the sun's motion, on the same grid."""
+        return self.a0, self.panorama, self.sun_rate
 
     # -- the panorama -----------------------------------------------------------------------------------------
-    def _prerender(self, n_fine: int, log) -> np.ndarray:
-        spec, inst, f = self.spec, self.spec.instrument, self.spec.subsamples
+    def _prerender(self, after_s: float, log) -> np.ndarray:
+        """The fine panorama lit by the sun ``after_s`` seconds after the spec's time (the same draws at any)."""
+        spec, inst, f, fine = self.spec, self.spec.instrument, self.spec.subsamples, self.fine
+        n_fine = int(np.ceil(self.span_deg / fine))
         shift = spec.params("band_shift")
         d = 0.0 if shift is None else shift["d_lambda_nm"]
         centres = [c + d for c in inst.band_center_nm]
@@ -208,11 +233,11 @@ class TruthWorld:
         # ray would be one draw per fine line, shared by all its samples: with the cell-average integration
         # below that imaged the scene ~0.04 IFOV off the true angle (a pose lag in every clean record).
         fine_inst = replace(inst, pixels_per_line=self.samples * f, lines_per_scan=n_fine,
-                            sweep_deg=n_fine * self.fine, band_center_nm=centres, oversampling=1,
+                            sweep_deg=n_fine * fine, band_center_nm=centres, oversampling=1,
                             vis_good_nm=[w + d for w in inst.vis_good_nm],
                             nir_good_nm=[w + d for w in inst.nir_good_nm],
                             dark_lines_start=0, dark_lines_end=0)
-        angles = self.a0 + (np.arange(n_fine) + 0.5) * self.fine
+        angles = self.a0 + (np.arange(n_fine) + 0.5) * fine
         poses = tuple(mount_pose(float(a), spec.mount) for a in angles)
         az = spec.params("sun_azimuth")
         site = spec.site if az is None else replace(spec.site, north_azimuth_deg=spec.site.north_azimuth_deg
@@ -222,7 +247,8 @@ class TruthWorld:
         world = TruthWorldScene(spec.scene, include_truth_only=spec.params("missing_object") is not None,
                                 material_scale=scales)
         ctx = RenderContext(instrument=fine_inst, site=site, mount=spec.mount, poses=poses,
-                            times_utc=np.full(n_fine, np.datetime64(spec.time_utc, "us")),
+                            times_utc=np.full(n_fine, np.datetime64(spec.time_utc, "us")
+                                              + np.timedelta64(int(round(after_s * 1e6)), "us")),
                             shutter_closed=np.zeros(n_fine, bool), atmosphere=spec.atmosphere, world=world,
                             seed=spec.seed + 7919,
                             effects=SensorEffects(psf=False, noise=False, oversampling=1, jitter=False),
@@ -234,30 +260,36 @@ class TruthWorld:
             rad = render_lines(ctx, idx)["radiance"]           # (n, samples * f, bands)
             out[lo:lo + len(idx)] = rad.reshape(len(idx), self.samples, f, self.bands).mean(axis=2)
             if log:
-                log(f"truth world: {lo + len(idx)}/{n_fine} fine lines")
+                log(f"truth world: {lo + len(idx)}/{n_fine} fine lines (sun at +{after_s:.0f} s)")
         return out
 
-    def _integrate(self, centre_deg: np.ndarray) -> np.ndarray:
-        """Radiance ``(k, samples, bands)`` of pixels centred on these angles: the fine cells their IFOV covers."""
+    def _integrate(self, centre_deg: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Radiance ``(k, samples, bands)`` of pixels centred on these angles, ``t_s`` seconds after the spec's
+        time: the fine cells their IFOV covers."""
         f = self.spec.subsamples
         x0 = (np.asarray(centre_deg, float) - self.a0) / self.fine - f / 2.0  # pixel's start, fine-cell units
         j = np.floor(x0).astype(int)[:, None] + np.arange(f + 2)[None, :]
         overlap = np.clip(np.minimum(j + 1, (x0 + f)[:, None]) - np.maximum(j, x0[:, None]), 0.0, None) / f
         # Beyond the pre-rendered range (a table overshooting its sweep) the edge cells stand in.
         j = np.clip(j, 0, self.panorama.shape[0] - 1)
-        return np.einsum("kj,kjsb->ksb", overlap, self.panorama[j], optimize=True)
+        out = np.einsum("kj,kjsb->ksb", overlap, self.panorama[j], optimize=True)
+        if t_s:
+            out += float(t_s) * np.einsum("kj,kjsb->ksb", overlap, self.sun_rate[j], optimize=True)
+        return out
 
     # -- one exposure ------------------------------------------------------------------------------------------
-    def radiance_line(self, true_angle_deg: float) -> np.ndarray:
-        """At-aperture radiance ``(samples, bands)`` of the line exposed at this true angle, optics applied."""
+    def radiance_line(self, true_angle_deg: float, t_s: float = 0.0) -> np.ndarray:
+        """At-aperture radiance ``(samples, bands)`` of the line exposed at this true angle ``t_s`` seconds after
+        the spec's time (its sun), optics applied."""
         theta = float(true_angle_deg) + self.lag_deg
         k = np.arange(-self.half, self.half + 1)
-        stack = self._integrate(theta + k * self.ifov)                 # (2h+1, samples, bands)
+        stack = self._integrate(theta + k * self.ifov, t_s)            # (2h+1, samples, bands)
         along = np.einsum("sk,ksb->sb", self.taps_y, stack)             # blur across lines, per sample
         return self.blur_x @ along                                      # blur along the line
 
-    def line(self, index: int, true_angle_deg: float, shutter_open: bool) -> np.ndarray:
-        """Raw counts ``(samples, bands)`` uint16 of acquisition line ``index``."""
+    def line(self, index: int, true_angle_deg: float, shutter_open: bool, t_s: float = 0.0) -> np.ndarray:
+        """Raw counts ``(samples, bands)`` uint16 of acquisition line ``index``, exposed ``t_s`` seconds after the
+        spec's time."""
         bias = self.bias.copy()
         if self.drift is not None:
             c0, c1 = self.dark_centres
@@ -268,5 +300,5 @@ class TruthWorld:
         rng = line_rng(self.spec.seed, STREAM_TRUTH_NOISE, index)
         counts = bias + correlated_noise((self.samples, self.bands), self.covariance, rng)
         if shutter_open:
-            counts = counts + self.radiance_line(true_angle_deg) * self.gain_factor / self.gain + self.stray
+            counts = counts + self.radiance_line(true_angle_deg, t_s) * self.gain_factor / self.gain + self.stray
         return np.clip(np.rint(counts), 0, self.full).astype(np.uint16)

@@ -125,6 +125,8 @@ def start_all(configs: EmulatorConfigs, *, seed: int = 0, scene_source_factory: 
         raise ValueError(f"unknown emulator {bad[0]!r} (known: {', '.join(DEVICES)})")
     parsed = [parse_fault(f) for f in faults]
     state = SharedState.create()
+    # The world's clock is the weather emulator's (the controller gives it the emulated offset).
+    state.clock_offset_s = configs.weather.emulator.clock_offset_s
     for dev, kind, param in parsed:
         state.set_fault(dev, kind, param)
     first = [d for d in devices if d == "spectrometer"] if configure_rest else []
@@ -134,6 +136,7 @@ def start_all(configs: EmulatorConfigs, *, seed: int = 0, scene_source_factory: 
         addresses.update(_start(first, configs, seed, state, scene_source_factory, procs))
         if configure_rest is not None:
             configs = configure_rest()
+            state.clock_offset_s = configs.weather.emulator.clock_offset_s
         addresses.update(_start([d for d in devices if d not in first], configs, seed, state,
                                 scene_source_factory, procs))
     except BaseException:

@@ -20,7 +20,8 @@ from ..config import SpectrometerConfig
 
 class SceneSource(Protocol):
     def line(self, index: int, true_angle_deg: float, utc_time_s: float, shutter_open: bool) -> np.ndarray:
-        """Raw counts of one line, uint16 of shape (samples, bands)."""
+        """Raw counts of one line, uint16 of shape (samples, bands), exposed at ``utc_time_s`` (seconds since the
+        epoch on the emulated world's clock, ``SharedState.world_time``)."""
 
 
 class SceneSourceFactory(Protocol):

@@ -175,7 +175,7 @@ class LineScanner:
                 continue
             shutter_open = self.state.shutter_open
             true_deg = self.state.true_angle_deg(due)
-            counts = self.source.line(i, true_deg, time.time(), shutter_open)
+            counts = self.source.line(i, true_deg, self.state.world_time(due), shutter_open)
             if self._log is not None:
                 self._log.write(f"{i},{i * period:.6f},{true_deg:.7f},{int(shutter_open)}\n")
             frame = frame_message(i, i * period, not shutter_open, counts)

@@ -1,5 +1,5 @@
 """State the emulators share: the turntable's motion plan, the shutter blade,
-and the fault each emulator is told to play.
+the emulated world's clock, and the fault each emulator is told to play.
 
 The launcher creates one ``multiprocessing.shared_memory`` block and hands
 its name to every emulator process. The turntable publishes its plan (see
@@ -64,6 +64,7 @@ class SharedState:
         self._fault_kind = np.ndarray((len(DEVICES),), np.uint64, buf, offset=1024)
         self._fault_param = np.ndarray((len(DEVICES),), np.float64, buf, offset=1088)
         self._fault_gen = np.ndarray((len(DEVICES),), np.uint64, buf, offset=1152)
+        self._clock = np.ndarray((1,), np.float64, buf, offset=1280)
 
     @classmethod
     def create(cls) -> "SharedState":
@@ -84,7 +85,7 @@ class SharedState:
         return self._shm.name
 
     def close(self) -> None:
-        for a in ("_u", "_f", "_fault_kind", "_fault_param", "_fault_gen"):
+        for a in ("_u", "_f", "_fault_kind", "_fault_param", "_fault_gen", "_clock"):
             setattr(self, a, None)
         self._shm.close()
         if self._owner:
@@ -125,6 +126,21 @@ class SharedState:
     @shutter_open.setter
     def shutter_open(self, value: bool) -> None:
         self._u[1] = 1 if value else 0
+
+    # the world's clock ----------------------------------------------------
+    @property
+    def clock_offset_s(self) -> float:
+        """The emulated world's UTC minus the host's [s] (0: the host's own clock)."""
+        return float(self._clock[0])
+
+    @clock_offset_s.setter
+    def clock_offset_s(self, value: float) -> None:
+        self._clock[0] = float(value)
+
+    def world_time(self, t_monotonic: float | None = None) -> float:
+        """The world's UTC [s since the epoch] at host monotonic time *t_monotonic* (now if None)."""
+        now_m, now_w = time.monotonic(), time.time()
+        return now_w + ((now_m if t_monotonic is None else t_monotonic) - now_m) + self.clock_offset_s
 
     # faults ---------------------------------------------------------------
     def set_fault(self, device: str, kind: str, param: float | None = None) -> None:

@@ -3,7 +3,8 @@
 The factory travels to the emulator process as a pickle; ``prepare()`` builds
 the world (pre-renders its panorama) there before the emulator reports its
 address, so no line is ever late for it. Each exposure is then imaged at the
-turntable's true angle from the shared emulator state.
+turntable's true angle from the shared emulator state, lit by the sun of its
+time on the emulated world's clock.
 """
 
 from __future__ import annotations
@@ -20,9 +21,13 @@ from ..config import SpectrometerConfig
 class TruthSource:
     def __init__(self, world: TruthWorld):
         self.world = world
+        #: The world's time [s since the epoch, UTC]: what its panorama is lit for.
+        self.t0 = float((world.spec.time_utc - np.datetime64(0, "us")) / np.timedelta64(1, "s"))
 
     def line(self, index: int, true_angle_deg: float, utc_time_s: float, shutter_open: bool) -> np.ndarray:
-        return self.world.line(index, true_angle_deg, shutter_open)
+        """``utc_time_s``: when the line is exposed, on the emulated world's clock (the spec's ``time_utc`` is
+        on it too)."""
+        return self.world.line(index, true_angle_deg, shutter_open, t_s=utc_time_s - self.t0)
 
 
 @dataclass

@@ -153,3 +153,70 @@ def test_band_shift_moves_the_band_centres_of_the_truth(setup):
     assert abs(first_order - d) > 0.1 * d   # what a first-order operator would have reported
     miss = np.linalg.norm((b - apply("band_shift", {"d_lambda_nm": d}, a, ctx, domain="radiance"))[inner])
     assert miss < 0.2 * np.linalg.norm((b - a)[inner])  # sub-band structure (the O2 line) is what it misses
+
+
+def test_the_sun_follows_the_exposure_time(setup):
+    """A line exposed t seconds after the world's time is lit by the sun of that moment, as the model renders a
+    line at its own time: a world frozen at its time was darker than every twin, whose scan starts 5-20 s later
+    (the sun ~0.05 deg higher: 0.36 counts on the quick view's open lines, taken from the stray light)."""
+    spec, world = setup
+    inst = spec.instrument
+    a = angles(inst, inst.lines_per_scan)
+    poses = tuple(mount_pose(float(x), spec.mount) for x in a)
+    dt = 20.0
+
+    def model(after_s):
+        # At the truth's own sampling, the same draws at both times: their difference is the sun's (the model's
+        # 3 x 3 rays a pixel flip whole ninths of a pixel at a moving shadow edge: +25 % here).
+        times = np.full(len(a), spec.time_utc) + np.timedelta64(int(after_s * 1e6), "us")
+        ctx = RenderContext(instrument=inst, site=spec.site, mount=spec.mount, poses=poses, times_utc=times,
+                            shutter_closed=np.zeros(len(a), bool), atmosphere=spec.atmosphere,
+                            world=SceneWorld(spec.scene), seed=1, sky_rays=spec.sky_rays,
+                            effects=SensorEffects(noise=False, oversampling=spec.subsamples, jitter=False))
+        return apply_psf(render_lines(ctx, range(len(a)))["radiance"].astype(float), inst.psf_sigma_x_px,
+                         inst.psf_sigma_y_px, 7)
+
+    inner = (slice(3, -3), slice(3, -3))
+    m0, m1 = model(0.0)[inner], model(dt)[inner]
+    t0 = np.stack([world.radiance_line(x) for x in a])[inner]
+    t1 = np.stack([world.radiance_line(x, t_s=dt) for x in a])[inner]
+    change_model, change_truth = (m1 - m0).mean(), (t1 - t0).mean()
+    assert change_model / m0.mean() > 2e-4                    # the sun rises at 10:00 EDT: a visible change
+    assert abs(change_truth / change_model - 1) < 0.05, (change_truth, change_model)
+    # per band too, and the frozen world (t_s = 0) keeps its old lines bit for bit
+    per_band = (t1 - t0).mean(axis=(0, 1)) / (m1 - m0).mean(axis=(0, 1))
+    assert np.all(np.abs(per_band - 1) < 0.1), per_band
+    np.testing.assert_array_equal(world.line(3, A0 + 1.0, True), world.line(3, A0 + 1.0, True, t_s=0.0))
+
+
+def test_the_emulator_images_each_line_at_its_world_time(setup):
+    """The spectrometer emulator's truth source hands the world each exposure's time on the emulated clock
+    (the shared state's offset, the controller's), in seconds after the world's own time."""
+    from drivers.emulators.state import SharedState
+    from drivers.emulators.truth_source import TruthSource
+
+    spec, world = setup
+    seen = []
+
+    class Spy:
+        def __init__(self, spec):
+            self.spec = spec
+
+        def line(self, index, angle, shutter_open, t_s=0.0):
+            seen.append(t_s)
+
+    src = TruthSource(Spy(spec))
+    t_world = float((spec.time_utc - np.datetime64(0, "us")) / np.timedelta64(1, "s"))
+    src.line(0, A0, t_world + 12.5, True)
+    assert seen == [pytest.approx(12.5, abs=1e-6)]
+    state = SharedState.create()
+    try:
+        import time
+
+        assert state.clock_offset_s == 0.0                  # the host's clock until told otherwise
+        state.clock_offset_s = t_world - time.time()         # the world's clock starts now at the world's time
+        m = time.monotonic()
+        assert state.world_time(m + 10.0) - state.world_time(m) == pytest.approx(10.0, abs=1e-3)
+        assert abs(state.world_time(m) - t_world) < 60.0     # (not a timing assertion: the clock it runs on)
+    finally:
+        state.close()
