@@ -86,39 +86,97 @@ class SkyBake:
 # --- texels ------------------------------------------------------------------------------------------------------
 
 
+@njit(cache=True, inline="always")
+def _texel_id(f, P, D, rng_m, down, size_per_m, faces, V, fn, edge):
+    """Texel id of a hit on face ``f``: ((face * 2 + side) * 32 + level) << 34 | sub-cell; ``down`` levels
+    finer than the range asks for."""
+    cos = fn[f, 0] * D[0] + fn[f, 1] * D[1] + fn[f, 2] * D[2]
+    side = 1 if cos > 0 else 0
+    # A footprint on a facet seen at grazing incidence stretches by 1 / cos (up to MAX_STRETCH).
+    target = max(rng_m * size_per_m / max(abs(cos), 1.0 / MAX_STRETCH), TEXEL_BASE_M)
+    level = max(min(int(np.floor(np.log2(target / TEXEL_BASE_M))), _LEVELS - 1) - down, 0)
+    cell = TEXEL_BASE_M * 2.0 ** level
+    n = min(max(int(np.ceil(edge[f] / cell)), 1), _MAX_SUBDIV)
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    e1x, e1y, e1z = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
+    e2x, e2y, e2z = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
+    px, py, pz = P[0] - V[a, 0], P[1] - V[a, 1], P[2] - V[a, 2]
+    d00 = e1x * e1x + e1y * e1y + e1z * e1z
+    d01 = e1x * e2x + e1y * e2y + e1z * e2z
+    d11 = e2x * e2x + e2y * e2y + e2z * e2z
+    d20 = px * e1x + py * e1y + pz * e1z
+    d21 = px * e2x + py * e2y + pz * e2z
+    den = d00 * d11 - d01 * d01
+    b1 = b2 = 0.0
+    if den > 0:
+        b1 = min(max((d11 * d20 - d01 * d21) / den, 0.0), 1.0)
+        b2 = min(max((d00 * d21 - d01 * d20) / den, 0.0), 1.0 - b1)
+    x, y = b1 * n, b2 * n
+    ci = min(int(x), n - 1)
+    cj = min(int(y), n - 1 - ci)
+    upper = 1 if (x - ci) + (y - cj) > 1.0 and ci + cj < n - 1 else 0
+    sub = (ci * n + cj) * 2 + upper
+    return (((f * 2 + side) * _LEVELS + level) << 34) | sub
+
+
 @njit(cache=True)
 def _texel_ids(face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, out):
-    """Texel id of each hit (face >= 0): ((face * 2 + side) * 32 + level) << 34 | sub-cell; ``down`` levels
-    finer than the range asks for."""
+    """``_texel_id`` of each hit (face >= 0)."""
     for i in range(face.shape[0]):
+        out[i] = _texel_id(face[i], P[i], D[i], rng_m[i], down[i], size_per_m, faces, V, fn, edge)
+
+
+@njit(cache=True, inline="always")
+def _search(table, t):
+    """Index of ``t`` in the sorted ``table``, -1 if absent."""
+    lo, hi = 0, table.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if table[mid] < t:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo if lo < table.shape[0] and table[lo] == t else -1
+
+
+@njit(cache=True)
+def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, refine_sky, max_refine,
+                    ids_a, rows_a, mat_a, ids_b, rows_b, mat_b, tex, ref):
+    """For each hit ``todo[i]``: its texel (refined while dark, ``TexelGeometry.texels_of``) and where the
+    texel's rays are: ``ref`` a row of ``mat_a`` (>= 0), of ``mat_b`` (-2 - row), or -1 where the store lacks
+    the texel (``tex`` then holds it, to be cast; ``down`` keeps how far the hit was refined)."""
+    k = mat_a.shape[1]
+    last_t, last_r = np.int64(-1), np.int64(-1)
+    for q in range(todo.shape[0]):
+        i = todo[q]
         f = face[i]
-        cos = fn[f, 0] * D[i, 0] + fn[f, 1] * D[i, 1] + fn[f, 2] * D[i, 2]
-        side = 1 if cos > 0 else 0
-        # A footprint on a facet seen at grazing incidence stretches by 1 / cos (up to MAX_STRETCH).
-        target = max(rng_m[i] * size_per_m / max(abs(cos), 1.0 / MAX_STRETCH), TEXEL_BASE_M)
-        level = max(min(int(np.floor(np.log2(target / TEXEL_BASE_M))), _LEVELS - 1) - down[i], 0)
-        cell = TEXEL_BASE_M * 2.0 ** level
-        n = min(max(int(np.ceil(edge[f] / cell)), 1), _MAX_SUBDIV)
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        e1x, e1y, e1z = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
-        e2x, e2y, e2z = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
-        px, py, pz = P[i, 0] - V[a, 0], P[i, 1] - V[a, 1], P[i, 2] - V[a, 2]
-        d00 = e1x * e1x + e1y * e1y + e1z * e1z
-        d01 = e1x * e2x + e1y * e2y + e1z * e2z
-        d11 = e2x * e2x + e2y * e2y + e2z * e2z
-        d20 = px * e1x + py * e1y + pz * e1z
-        d21 = px * e2x + py * e2y + pz * e2z
-        den = d00 * d11 - d01 * d01
-        b1 = b2 = 0.0
-        if den > 0:
-            b1 = min(max((d11 * d20 - d01 * d21) / den, 0.0), 1.0)
-            b2 = min(max((d00 * d21 - d01 * d20) / den, 0.0), 1.0 - b1)
-        x, y = b1 * n, b2 * n
-        ci = min(int(x), n - 1)
-        cj = min(int(y), n - 1 - ci)
-        upper = 1 if (x - ci) + (y - cj) > 1.0 and ci + cj < n - 1 else 0
-        sub = (ci * n + cj) * 2 + upper
-        out[i] = (((f * 2 + side) * _LEVELS + level) << 34) | sub
+        while True:
+            t = _texel_id(f, P[i], D[i], rng_m[i], down[i], size_per_m, faces, V, fn, edge)
+            # Neighbouring sub-samples mostly share a texel: one search for a run of them.
+            if t != last_t:
+                j = _search(ids_a, t)
+                if j >= 0:
+                    r = rows_a[j]
+                else:
+                    j = _search(ids_b, t)
+                    r = -2 - rows_b[j] if j >= 0 else -1
+                last_t, last_r = t, r
+            r = last_r
+            tex[i], ref[i] = t, r
+            if r == -1 or down[i] >= max_refine:
+                break
+            level = (t >> 34) % _LEVELS
+            # Only where a finer level splits the face: a leaf smaller than half a texel is one texel at
+            # every level, with the same centroid.
+            if level == 0 or not edge[f] > TEXEL_BASE_M * 2.0 ** (level - 1):
+                break
+            sky = 0
+            for j in range(k):
+                m = mat_a[r, j] if r >= 0 else mat_b[-2 - r, j]
+                sky += m < 0
+            if not sky / k < refine_sky:  # the sky-view fraction, as (mat < 0).mean() gives it
+                break
+            down[i] += 1
 
 
 @njit(cache=True)
@@ -280,25 +338,23 @@ class TexelGeometry:
         edge): its hits go to the texel one level finer that holds them, up to ``MAX_REFINE`` levels, so
         near an occluder's foot the texels shrink towards the hit. Truly enclosed hits stay as dark.
         """
-        down = np.zeros(len(face), np.int64)
-        ids = self.ids(face, points, directions, range_m, down)
-        todo = np.arange(len(ids))
-        for _ in range(MAX_REFINE):
-            uniq, inv = np.unique(ids[todo], return_inverse=True)
-            mat = store.get(uniq, cast)
-            level = (uniq >> 34) % _LEVELS
-            # Only where a finer level splits the face: a face smaller than half a texel (a leaf) is one texel
-            # at every level, with the same centroid.
-            finer = self.edge[(uniq >> 34) // (2 * _LEVELS)] > TEXEL_BASE_M * 2.0 ** (level - 1)
-            dark = ((mat < 0).mean(axis=1) < REFINE_SKY_VIEW) & (level > 0) & finer
-            todo = todo[dark[inv]]
-            if not len(todo):
-                break
-            down[todo] += 1
-            ids[todo] = self.ids(face[todo], points[todo], directions[todo], range_m[todo], down[todo])
-        uniq, inv = np.unique(ids, return_inverse=True)
-        mat = store.get(uniq, cast)
-        return uniq, inv.astype(np.int64), mat
+        face = np.ascontiguousarray(face, np.int64)
+        P, D = np.ascontiguousarray(points, np.float64), np.ascontiguousarray(directions, np.float64)
+        rng_m = np.ascontiguousarray(range_m, np.float64)
+        n = len(face)
+        down, tex, ref = np.zeros(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+        todo = np.arange(n)
+        # Each round resolves every hit as far as the store allows; the texels it lacks are cast (at once,
+        # as one batch) and their hits resume where they stopped.
+        while len(todo):
+            _resolve_texels(todo, face, P, D, rng_m, down, self.size_per_m, self.F, self.V, self.fn, self.edge,
+                            REFINE_SKY_VIEW, MAX_REFINE, *store.tables(), tex, ref)
+            todo = todo[ref[todo] == -1]
+            if len(todo):
+                new = np.unique(tex[todo])
+                store.add(new, cast(new))
+        uniq, first, inv = np.unique(tex, return_index=True, return_inverse=True)
+        return uniq, inv.astype(np.int64), store.rows_of(ref[first])
 
     def rays(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """Origins and unit directions (float32, texel-major, ``rays`` per texel) of the texels' rays."""
@@ -348,16 +404,18 @@ def _warn(msg: str) -> None:
 
 
 class TexelStore:
-    """Cast texels: sorted ids and the material (int8, -1 sky) each of their rays met.
+    """Cast texels: their ids and the material (int8, -1 sky) each of their rays met.
 
-    What was loaded is in ``ids``/``mat``; what was cast since the last flush (this ``render_lines`` call)
-    in a buffer with a sorted index, written out and dropped at ``flush``.
+    What was loaded is ``mat`` (the shards' rows as read), found through ``ids`` (sorted, unique) and
+    ``rows`` (each id's row of ``mat``); what was cast since the last flush (this ``render_lines`` call) sits
+    in a buffer with a sorted index of its own, written out and dropped at ``flush``.
     """
 
     def __init__(self, key: str, rays: int, directory: str | None):
         self.key, self.rays = key, rays
         self.folder = None if directory is None else Path(directory) / f"sky-{key}"
         self.ids = np.zeros(0, np.int64)
+        self.rows = np.zeros(0, np.int64)
         self.mat = np.zeros((0, rays), np.int8)
         # Cast since the last flush: rows appended to a buffer, found through a sorted index of their ids.
         self._new_ids = np.zeros(0, np.int64)
@@ -368,52 +426,59 @@ class TexelStore:
         if self.folder is not None and self.folder.is_dir():
             self._load()
 
+    def _read(self, path: Path):
+        """A shard's ``(ids, mat)``, or None if it is gone or unreadable (then removed, to be cast again)."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                i, m, key = z["ids"], z["mat"], str(z["key"])
+            if key != self.key or i.dtype != np.int64 or m.dtype != np.int8 or m.shape != (len(i), self.rays):
+                raise ValueError("its contents do not match this cache's key and shape")
+        except FileNotFoundError:
+            return None  # removed meanwhile by another worker that found it unreadable
+        except Exception as e:  # noqa: BLE001 - any unreadable file is rebuilt, whatever numpy raised
+            _warn(f"{path} is unreadable ({type(e).__name__}: {e}); its texels will be cast again")
+            with _suppress_missing():
+                path.unlink()
+            return None
+        return i, m
+
     def _load(self) -> None:
         assert self.folder is not None
         ids, mats = [], []
         for path in sorted(self.folder.glob("texels-*.npz")):
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    i, m, key = z["ids"], z["mat"], str(z["key"])
-                if key != self.key or i.dtype != np.int64 or m.dtype != np.int8 or m.shape != (len(i), self.rays):
-                    raise ValueError("its contents do not match this cache's key and shape")
-            except FileNotFoundError:
-                continue  # removed meanwhile by another worker that found it unreadable
-            except Exception as e:  # noqa: BLE001 - any unreadable file is rebuilt, whatever numpy raised
-                _warn(f"{path} is unreadable ({type(e).__name__}: {e}); its texels will be cast again")
-                with _suppress_missing():
-                    path.unlink()
-                continue
-            ids.append(i)
-            mats.append(m)
-            self.loaded_files += 1
+            got = self._read(path)
+            if got is not None:
+                ids.append(got[0])
+                mats.append(got[1])
+                self.loaded_files += 1
         if ids:
+            # Each shard is sorted: a stable sort merges their runs, and of an id two shards hold (the same
+            # bits, cast by two chunks) the first is kept. The rows stay where they were read (no ~100 MB
+            # gather of the whole table into sorted order).
             all_ids = np.concatenate(ids)
-            self.ids, first = np.unique(all_ids, return_index=True)
-            self.mat = np.concatenate(mats)[first]
+            order = np.argsort(all_ids, kind="stable")
+            s = all_ids[order]
+            first = np.ones(len(s), bool)
+            first[1:] = s[1:] != s[:-1]
+            self.ids, self.rows = s[first], order[first]
+            self.mat = np.concatenate(mats)
 
-    @staticmethod
-    def _find(table: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pos = np.searchsorted(table, ids)
-        if not len(table):
-            return pos, np.zeros(len(ids), bool)
-        return pos, (pos < len(table)) & (table[np.minimum(pos, len(table) - 1)] == ids)
+    def tables(self):
+        """``(ids, rows, mat)`` of what was loaded and of what was cast since the last flush (``_resolve_texels``)."""
+        return self.ids, self.rows, self.mat, self._new_ids, self._new_rows, self._buf
 
-    def get(self, ids: np.ndarray, cast) -> np.ndarray:
-        """The ``(n, rays)`` materials of the sorted unique ``ids``; ``cast(missing_ids)`` gives those not here."""
-        out = np.empty((len(ids), self.rays), np.int8)
-        pos, found = self._find(self.ids, ids)
-        out[found] = self.mat[pos[found]]
-        rest = np.flatnonzero(~found)
-        if len(rest):
-            pos2, found2 = self._find(self._new_ids, ids[rest])
-            out[rest[found2]] = self._buf[self._new_rows[pos2[found2]]]
-            missing = rest[~found2]
-            if len(missing):
-                m = np.asarray(cast(ids[missing]), np.int8).reshape(len(missing), self.rays)
-                out[missing] = m
-                self._append(ids[missing], m, pos2[~found2])
+    def rows_of(self, ref: np.ndarray) -> np.ndarray:
+        """The ``(n, rays)`` materials of references into ``tables()`` (>= 0: loaded row, else -2 - new row)."""
+        out = np.empty((len(ref), self.rays), np.int8)
+        old = ref >= 0
+        out[old] = self.mat[ref[old]]
+        out[~old] = self._buf[-2 - ref[~old]]
         return out
+
+    def add(self, ids: np.ndarray, mat) -> None:
+        """Keep the just cast texels ``ids`` (sorted, unique, none already here) with their materials."""
+        m = np.asarray(mat, np.int8).reshape(len(ids), self.rays)
+        self._append(ids, m, np.searchsorted(self._new_ids, ids))
 
     def _append(self, ids: np.ndarray, mat: np.ndarray, at: np.ndarray) -> None:
         n, k = self._n, len(ids)
