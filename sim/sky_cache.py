@@ -254,6 +254,47 @@ def _lerp(table, x, scale):
     return table[j] + t * (table[j + 1] - table[j])
 
 
+@njit(cache=True, inline="always")
+def _turn(v):
+    """cos and sin of 2 pi v (v in [0, 1)) to ~1e-15, inlined: the nearest quarter turn exactly, the rest
+    (within +-pi/4) by its Taylor series, where two libm calls cost more than the rest of a sky ray."""
+    q = int(v * 4.0 + 0.5)
+    a = 2.0 * np.pi * (v - 0.25 * q)  # an exact reduction: v and q / 4 are within a factor of 2
+    a2 = a * a
+    s = a * (1.0 + a2 * (-1.0 / 6 + a2 * (1.0 / 120 + a2 * (-1.0 / 5040 + a2 * (1.0 / 362880 + a2 * (
+        -1.0 / 39916800 + a2 * (1.0 / 6227020800 + a2 * (-1.0 / 1307674368000))))))))
+    c = 1.0 + a2 * (-0.5 + a2 * (1.0 / 24 + a2 * (-1.0 / 720 + a2 * (1.0 / 40320 + a2 * (-1.0 / 3628800 + a2 * (
+        1.0 / 479001600 + a2 * (-1.0 / 87178291200 + a2 * (1.0 / 20922789888000))))))))
+    q &= 3
+    if q == 0:
+        return c, s
+    if q == 1:
+        return -s, c
+    if q == 2:
+        return -c, -s
+    return s, -c
+
+
+#: Texels whose ray draws are hashed side by side (``_block_draws``).
+_DRAW_BLOCK = 64
+
+
+@njit(cache=True, inline="always")
+def _block_draws(ids, i0, m, k, s, h, u1, u2):
+    """The ``k`` draws of texels ``ids[i0:i0 + m]`` (``_texel_frames``' numbers) into ``u1``, ``u2`` rows 0..m-1.
+    Each texel's hashes form a serial chain; stepping ``m`` chains at once overlaps their latencies (the
+    chain one texel at a time was half the sky weights' time)."""
+    for q in range(m):
+        h[q] = _splitmix(s ^ np.uint64(ids[i0 + q]))
+    for j in range(k):
+        for q in range(m):
+            x = _splitmix(h[q])
+            u1[q, j] = _uniform(x)
+            x = _splitmix(x)
+            u2[q, j] = _uniform(x)
+            h[q] = x
+
+
 @njit(cache=True)
 def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_rad, zenith_shape, grad_t, expd_t,
                        out):
@@ -267,40 +308,41 @@ def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_
     qscale = (expd_t.shape[0] - 1.0) / np.sqrt(2.0)
     k = mat.shape[1]
     s = _splitmix(np.uint64(seed))
-    for i in range(ids.shape[0]):
-        t = ids[i]
-        _, _, _, nx, ny, nz = _texel_point(t, faces, V, fn, edge)
-        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-        nx, ny, nz = nx / ln, ny / ln, nz / ln
-        if abs(nx) < 0.9:
-            tx, ty, tz = 0.0, nz, -ny
-        else:
-            tx, ty, tz = -nz, 0.0, nx
-        lt = np.sqrt(tx * tx + ty * ty + tz * tz)
-        tx, ty, tz = tx / lt, ty / lt, tz / lt
-        bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
-        h = _splitmix(s ^ np.uint64(t))
-        acc = 0.0
-        for j in range(k):
-            h = _splitmix(h)
-            v1 = _uniform(h)
-            h = _splitmix(h)
-            v2 = _uniform(h)
-            if mat[i, j] >= 0:
-                continue
-            r = np.sqrt(v1)
-            phi = 2.0 * np.pi * v2
-            x, y = r * np.cos(phi), r * np.sin(phi)
-            z = np.sqrt(max(0.0, 1.0 - v1))
-            dz = x * tz + y * bz + z * nz
-            if dz <= 0:
-                continue
-            dx = x * tx + y * bx + z * nx
-            dy = x * ty + y * by + z * ny
-            cos_chi = min(max(dx * sun[0] + dy * sun[1] + dz * sun[2], -1.0), 1.0)
-            ind = base + c * _lerp(expd_t, np.sqrt(1.0 - cos_chi), qscale) + e * cos_chi * cos_chi
-            acc += ind * _lerp(grad_t, min(dz, 1.0), gscale)
-        out[i] = np.pi * zenith_shape * acc / (ref * k)
+    h = np.empty(_DRAW_BLOCK, np.uint64)
+    u1, u2 = np.empty((_DRAW_BLOCK, k)), np.empty((_DRAW_BLOCK, k))
+    for i0 in range(0, ids.shape[0], _DRAW_BLOCK):
+        m = min(_DRAW_BLOCK, ids.shape[0] - i0)
+        _block_draws(ids, i0, m, k, s, h, u1, u2)
+        for q in range(m):
+            i = i0 + q
+            _, _, _, nx, ny, nz = _texel_point(ids[i], faces, V, fn, edge)
+            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+            nx, ny, nz = nx / ln, ny / ln, nz / ln
+            if abs(nx) < 0.9:
+                tx, ty, tz = 0.0, nz, -ny
+            else:
+                tx, ty, tz = -nz, 0.0, nx
+            lt = np.sqrt(tx * tx + ty * ty + tz * tz)
+            tx, ty, tz = tx / lt, ty / lt, tz / lt
+            bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+            acc = 0.0
+            for j in range(k):
+                if mat[i, j] >= 0:
+                    continue
+                v1 = u1[q, j]
+                r = np.sqrt(v1)
+                cp, sp = _turn(u2[q, j])
+                x, y = r * cp, r * sp
+                z = np.sqrt(max(0.0, 1.0 - v1))
+                dz = x * tz + y * bz + z * nz
+                if dz <= 0:
+                    continue
+                dx = x * tx + y * bx + z * nx
+                dy = x * ty + y * by + z * ny
+                cos_chi = min(max(dx * sun[0] + dy * sun[1] + dz * sun[2], -1.0), 1.0)
+                ind = base + c * _lerp(expd_t, np.sqrt(1.0 - cos_chi), qscale) + e * cos_chi * cos_chi
+                acc += ind * _lerp(grad_t, min(dz, 1.0), gscale)
+            out[i] = np.pi * zenith_shape * acc / (ref * k)
 
 
 class TexelGeometry:
