@@ -46,10 +46,10 @@ import numpy as np
 from numba import njit
 
 from sim import atmosphere as atmos
-from sim.tracer_kernels import surface_rays
 
 #: Bumped whenever what a cached texel means changes (ids, draws, rays): old caches are then ignored.
-CODE_VERSION = "sky-texels-1"
+#: 2: the rays' azimuths through ``_turn`` (their float32 directions may differ from 1's in the last bit).
+CODE_VERSION = "sky-texels-2"
 #: Edge [m] of level-0 texels; level L is 2^L times it.
 TEXEL_BASE_M = 1e-3
 _LEVELS = 32
@@ -214,22 +214,6 @@ def _uniform(h):
     return (h >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@njit(cache=True)
-def _texel_frames(ids, k, seed, faces, V, fn, edge, P_out, N_out, u1, u2):
-    """Centroid, facing normal and the k ray draws (two uniforms each, hashed from seed and texel) of each texel."""
-    s = _splitmix(np.uint64(seed))
-    for i in range(ids.shape[0]):
-        t = ids[i]
-        P_out[i, 0], P_out[i, 1], P_out[i, 2], N_out[i, 0], N_out[i, 1], N_out[i, 2] = _texel_point(
-            t, faces, V, fn, edge)
-        h = _splitmix(s ^ np.uint64(t))
-        for j in range(k):
-            h = _splitmix(h)
-            u1[i, j] = _uniform(h)
-            h = _splitmix(h)
-            u2[i, j] = _uniform(h)
-
-
 #: Nodes of the sky-shape tables (``_sky_tables``): linear interpolation errs < 1e-6 relative (measured).
 SKY_TABLE_NODES = 4097
 
@@ -281,9 +265,9 @@ _DRAW_BLOCK = 64
 
 @njit(cache=True, inline="always")
 def _block_draws(ids, i0, m, k, s, h, u1, u2):
-    """The ``k`` draws of texels ``ids[i0:i0 + m]`` (``_texel_frames``' numbers) into ``u1``, ``u2`` rows 0..m-1.
-    Each texel's hashes form a serial chain; stepping ``m`` chains at once overlaps their latencies (the
-    chain one texel at a time was half the sky weights' time)."""
+    """The ``k`` ray draws (two uniforms each, hashed from the seed and the texel) of texels ``ids[i0:i0 + m]``
+    into rows 0..m-1 of ``u1``, ``u2``. Each texel's hashes form a serial chain; stepping ``m`` chains at once
+    overlaps their latencies."""
     for q in range(m):
         h[q] = _splitmix(s ^ np.uint64(ids[i0 + q]))
     for j in range(k):
@@ -299,7 +283,7 @@ def _block_draws(ids, i0, m, k, s, h, u1, u2):
 def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_rad, zenith_shape, grad_t, expd_t,
                        out):
     """pi/k sum over the texel's sky rays of the CIE sky shape s(d) (``sim.atmosphere.sky_view_weight``),
-    the rays' directions regenerated from the same draws as ``_texel_frames`` and ``surface_rays``."""
+    the rays' directions regenerated from the same draws as ``_texel_rays``."""
     a, b, c, d, e = cie[0], cie[1], cie[2], cie[3], cie[4]
     zs = sun_zenith_rad
     ref = (1.0 + c * (np.exp(d * zs) - np.exp(d * np.pi / 2)) + e * np.cos(zs) ** 2) * (1.0 + a * np.exp(b))
@@ -343,6 +327,44 @@ def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_
                 ind = base + c * _lerp(expd_t, np.sqrt(1.0 - cos_chi), qscale) + e * cos_chi * cos_chi
                 acc += ind * _lerp(grad_t, min(dz, 1.0), gscale)
             out[i] = np.pi * zenith_shape * acc / (ref * k)
+
+
+@njit(cache=True)
+def _texel_rays(ids, k, seed, faces, V, fn, edge, O_out, D_out):
+    """The ``k`` cosine-weighted rays of each texel (texel-major): from its centroid lifted along its facing
+    normal as ``sim.tracer_kernels.surface_rays`` lifts them, in the directions of its draws (Malley's method,
+    the azimuth through ``_turn`` as ``_texel_sky_weights`` takes it)."""
+    h = np.empty(_DRAW_BLOCK, np.uint64)
+    u1, u2 = np.empty((_DRAW_BLOCK, k)), np.empty((_DRAW_BLOCK, k))
+    s = _splitmix(np.uint64(seed))
+    for i0 in range(0, ids.shape[0], _DRAW_BLOCK):
+        m = min(_DRAW_BLOCK, ids.shape[0] - i0)
+        _block_draws(ids, i0, m, k, s, h, u1, u2)
+        for q in range(m):
+            i = i0 + q
+            px, py, pz, nx, ny, nz = _texel_point(ids[i], faces, V, fn, edge)
+            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+            nx, ny, nz = nx / ln, ny / ln, nz / ln
+            eps = 4.0 * (1e-4 + 4e-7 * (abs(px) + abs(py) + abs(pz)))
+            ox, oy, oz = px + eps * nx, py + eps * ny, pz + eps * nz
+            if abs(nx) < 0.9:
+                tx, ty, tz = 0.0, nz, -ny
+            else:
+                tx, ty, tz = -nz, 0.0, nx
+            lt = np.sqrt(tx * tx + ty * ty + tz * tz)
+            tx, ty, tz = tx / lt, ty / lt, tz / lt
+            bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+            for j in range(k):
+                v1 = u1[q, j]
+                r = np.sqrt(v1)
+                cp, sp = _turn(u2[q, j])
+                x, y = r * cp, r * sp
+                z = np.sqrt(max(0.0, 1.0 - v1))
+                o = i * k + j
+                O_out[o, 0], O_out[o, 1], O_out[o, 2] = ox, oy, oz
+                D_out[o, 0] = x * tx + y * bx + z * nx
+                D_out[o, 1] = x * ty + y * by + z * ny
+                D_out[o, 2] = x * tz + y * bz + z * nz
 
 
 class TexelGeometry:
@@ -401,12 +423,8 @@ class TexelGeometry:
     def rays(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """Origins and unit directions (float32, texel-major, ``rays`` per texel) of the texels' rays."""
         n, k = len(ids), self.bake.rays
-        P, N = np.empty((n, 3)), np.empty((n, 3))
-        u1, u2 = np.empty((n, k)), np.empty((n, k))
-        _texel_frames(np.ascontiguousarray(ids, np.int64), k, self.bake.seed, self.F, self.V, self.fn, self.edge,
-                      P, N, u1, u2)
         O, D = np.empty((n * k, 3), np.float32), np.empty((n * k, 3), np.float32)
-        surface_rays(P, N, k, u1, u2, np.zeros(3), O, D)
+        _texel_rays(np.ascontiguousarray(ids, np.int64), k, self.bake.seed, self.F, self.V, self.fn, self.edge, O, D)
         return O, D
 
     def sky_weights(self, ids, mat, to_sun, sky_type: int) -> np.ndarray:
