@@ -367,6 +367,24 @@ def _texel_rays(ids, k, seed, faces, V, fn, edge, O_out, D_out):
                 D_out[o, 2] = x * tz + y * bz + z * nz
 
 
+@njit(cache=True)
+def _face_frames(V, F, fn, edge):
+    """Each face's unit normal (zero for a degenerate one) and longest edge, in one pass (each worker builds
+    them every hour: numpy's temporaries over ~5e5 faces took ~0.6 s). The same operations, in numpy's order."""
+    for f in range(F.shape[0]):
+        a, b, c = F[f, 0], F[f, 1], F[f, 2]
+        ux, uy, uz = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
+        vx, vy, vz = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+        ln = ln if ln > 0 else 1.0
+        fn[f, 0], fn[f, 1], fn[f, 2] = nx / ln, ny / ln, nz / ln
+        wx, wy, wz = V[c, 0] - V[b, 0], V[c, 1] - V[b, 1], V[c, 2] - V[b, 2]
+        ex, ey, ez = V[a, 0] - V[c, 0], V[a, 1] - V[c, 1], V[a, 2] - V[c, 2]
+        edge[f] = max(max(np.sqrt(ux * ux + uy * uy + uz * uz), np.sqrt(wx * wx + wy * wy + wz * wz)),
+                      np.sqrt(ex * ex + ey * ey + ez * ez))
+
+
 class TexelGeometry:
     """The scene's faces as texels: ids of hits, and the rays each texel casts."""
 
@@ -375,12 +393,8 @@ class TexelGeometry:
             raise ValueError(f"sky bake: {len(scene.faces)} faces, at most {_MAX_FACES - 1} can be texelled")
         self.V = np.ascontiguousarray(scene.vertices, np.float64)
         self.F = np.ascontiguousarray(scene.faces, np.int64)
-        p0, p1, p2 = (self.V[self.F[:, k]] for k in range(3))
-        n = np.cross(p1 - p0, p2 - p0)
-        ln = np.linalg.norm(n, axis=1, keepdims=True)
-        self.fn = n / np.where(ln > 0, ln, 1.0)
-        self.edge = np.maximum.reduce([np.linalg.norm(p1 - p0, axis=1), np.linalg.norm(p2 - p1, axis=1),
-                                       np.linalg.norm(p0 - p2, axis=1)])
+        self.fn, self.edge = np.empty((len(self.F), 3)), np.empty(len(self.F))
+        _face_frames(self.V, self.F, self.fn, self.edge)
         self.size_per_m = float(texel_rad) * bake.texel_px
         self.bake = bake
         self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
