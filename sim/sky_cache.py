@@ -188,6 +188,21 @@ def _splitmix(x):
 
 
 @njit(cache=True, inline="always")
+def _unit_frame(nx, ny, nz):
+    """The unit normal and an orthonormal tangent and bitangent around it (the frame a texel's rays are drawn
+    in, by both the sky weights and the rays themselves: the same directions)."""
+    ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+    nx, ny, nz = nx / ln, ny / ln, nz / ln
+    if abs(nx) < 0.9:
+        tx, ty, tz = 0.0, nz, -ny
+    else:
+        tx, ty, tz = -nz, 0.0, nx
+    lt = np.sqrt(tx * tx + ty * ty + tz * tz)
+    tx, ty, tz = tx / lt, ty / lt, tz / lt
+    return nx, ny, nz, tx, ty, tz, ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+
+
+@njit(cache=True, inline="always")
 def _texel_point(t, faces, V, fn, edge):
     """Centroid and facing unit normal of texel ``t``."""
     sub = t & ((1 << 34) - 1)
@@ -300,15 +315,7 @@ def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_
         for q in range(m):
             i = i0 + q
             _, _, _, nx, ny, nz = _texel_point(ids[i], faces, V, fn, edge)
-            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-            nx, ny, nz = nx / ln, ny / ln, nz / ln
-            if abs(nx) < 0.9:
-                tx, ty, tz = 0.0, nz, -ny
-            else:
-                tx, ty, tz = -nz, 0.0, nx
-            lt = np.sqrt(tx * tx + ty * ty + tz * tz)
-            tx, ty, tz = tx / lt, ty / lt, tz / lt
-            bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+            nx, ny, nz, tx, ty, tz, bx, by, bz = _unit_frame(nx, ny, nz)
             acc = 0.0
             for j in range(k):
                 if mat[i, j] >= 0:
@@ -343,17 +350,9 @@ def _texel_rays(ids, k, seed, faces, V, fn, edge, O_out, D_out):
         for q in range(m):
             i = i0 + q
             px, py, pz, nx, ny, nz = _texel_point(ids[i], faces, V, fn, edge)
-            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-            nx, ny, nz = nx / ln, ny / ln, nz / ln
+            nx, ny, nz, tx, ty, tz, bx, by, bz = _unit_frame(nx, ny, nz)
             eps = 4.0 * (1e-4 + 4e-7 * (abs(px) + abs(py) + abs(pz)))
             ox, oy, oz = px + eps * nx, py + eps * ny, pz + eps * nz
-            if abs(nx) < 0.9:
-                tx, ty, tz = 0.0, nz, -ny
-            else:
-                tx, ty, tz = -nz, 0.0, nx
-            lt = np.sqrt(tx * tx + ty * ty + tz * tz)
-            tx, ty, tz = tx / lt, ty / lt, tz / lt
-            bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
             for j in range(k):
                 v1 = u1[q, j]
                 r = np.sqrt(v1)
