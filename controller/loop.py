@@ -254,11 +254,37 @@ def effects_context(rec, inst, model_ctx, sim_dir: Path, radiance):
                    **mixed)
 
 
+@dataclass(frozen=True)
+class TwinSetup:
+    """What the loop and the site model's carrying both read of a record's twin: the record, its instrument,
+    the model's render context, the twin's pre-PSF radiance, the effect library's context and the noise
+    [counts] the twin was rendered with."""
+
+    rec: object
+    inst: object
+    model_ctx: object
+    radiance: np.ndarray
+    ctx: object
+    noise: np.ndarray
+
+
+def twin_setup(record: Path) -> TwinSetup:
+    from controller import render
+    from controller.products import instrument_of
+    from sim.sensor import line_noise
+
+    rec = read_record(record)
+    inst = instrument_of(rec)
+    model_ctx = render.build_context(rec)
+    radiance = np.asarray(envi.open_cube(record / "sim" / "radiance.hdr"), np.float32)
+    ctx = effects_context(rec, inst, model_ctx, record / "sim", radiance)
+    noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
+    return TwinSetup(rec, inst, model_ctx, radiance, ctx, noise)
+
+
 def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> dict:
     from controller import render, validate
-    from controller.products import instrument_of
     from sim.calibrate import calibrate
-    from sim.sensor import line_noise
     from validation.attribution import ALL, attribute
     from controller.validate import as_image
     from validation.pipeline import validate_pair
@@ -269,14 +295,11 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> di
     if not (record / "validation" / "metrics.json").exists():
         log("loop: validating the pair first")
         validate.run(record, quick=True, seed=seed, log=log)
-    rec = read_record(record)
-    inst = instrument_of(rec)
-    model_ctx = render.build_context(rec)
+    twin = twin_setup(record)
+    rec, inst, model_ctx, twin_radiance, ctx, noise = (twin.rec, twin.inst, twin.model_ctx, twin.radiance,
+                                                       twin.ctx, twin.noise)
     measured = np.asarray(rec.cube, np.float64)
     synthetic = np.asarray(envi.open_cube(record / "sim" / "raw.hdr"), np.float64)
-    twin_radiance = np.asarray(envi.open_cube(record / "sim" / "radiance.hdr"), np.float32)
-    ctx = effects_context(rec, inst, model_ctx, record / "sim", twin_radiance)
-    noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
     candidates = [c for c in ALL if rerender or c != "sun_azimuth"]
     def rerendered(name, params):
         from dataclasses import replace

@@ -254,24 +254,16 @@ def carried_counts(record: Path, effects: list[dict], objects: list) -> np.ndarr
     """The bare twin with the effects and the objects' relit patches, on its noise-free counts and its own
     noise added back after, as the loop fits them (a carried blur must not smooth the twin's noise, which the
     loop takes as known)."""
-    from controller import render
-    from controller.loop import effects_context
-    from controller.products import instrument_of
-    from controller.records import read_record
+    from controller.loop import twin_setup
     from sim.effects import apply_all
     from sim.object_patch import relit
-    from sim.sensor import line_noise
 
     sim = record / "sim"
-    rec = read_record(record)
-    inst = instrument_of(rec)
-    model_ctx = render.build_context(rec)
-    radiance = np.asarray(envi.open_cube(sim / "radiance.hdr"), np.float32)
-    ctx = effects_context(rec, inst, model_ctx, sim, radiance)
+    twin = twin_setup(record)
+    rec, inst, ctx, noise = twin.rec, twin.inst, twin.ctx, twin.noise
     bare = np.asarray(envi.open_cube(sim / "raw_model.hdr"), np.float64)
     pairs = [(e["name"], {**e["params"], **({"material": e["material"]} if e["material"] else {})})
              for e in effects]
-    noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
     clean = apply_all(pairs, bare - noise, ctx, domain="counts")
     above = clean - ctx.bias_cube(rec.lines)
     for _, patch in objects:

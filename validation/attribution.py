@@ -511,15 +511,18 @@ class _Selector:
         covers ``min_material_px`` pixels at least half (a material seen only in mixed pixels is fitted to the
         model's sampling there)."""
         rel, bands = self.relevance, self.prob.m.shape[2]
+
+        def enough(pixels, ssr) -> bool:
+            return (fit.delta_ssr >= self.min_chi2_gain * int(pixels.sum()) * bands
+                    and fit.delta_ssr >= rel.min_rel_gain * ssr)
+
         if fit.cand.name != "material_scale":
-            return (fit.delta_ssr >= self.min_chi2_gain * int(mask.sum()) * bands
-                    and fit.delta_ssr >= rel.min_rel_gain * ssr0)
+            return enough(mask, ssr0)
         w = material_weight(self.prob.ctx, fit.cand.fixed["material"])
         if int((mask & (w >= 0.5)).sum()) < rel.min_material_px:
             return False
         own = mask & (w > 0)
-        return (fit.delta_ssr >= self.min_chi2_gain * int(own.sum()) * bands
-                and fit.delta_ssr >= rel.min_rel_gain * self.prob.ssr(self.chain, own)[0])
+        return enough(own, self.prob.ssr(self.chain, own)[0])
 
     def _score(self, fit: _Fit, ssr0: float, mask, k_before: int) -> None:
         prob = self.prob
