@@ -109,10 +109,13 @@ async def test_invalid_registers_become_none_each_named(wx, emulators):
                                           ("corrupt", (DeviceTimeout, ProtocolError)),
                                           ("drop", (DeviceTimeout, NotConnected))])
 async def test_link_faults_then_recovery(wx, emulators, fault, errors):
-    emulators.inject("weather", fault, 0.6 if fault == "slow" else None)
-    await asyncio.sleep(0.05)
+    timeout_s = 0.3
+    # A slow reply must come after every try has given up: the driver sends the query again (config.retries),
+    # and a reply late by less than all tries together may answer the last one, which is a good reading.
+    slow_s = 4 * (wx.config.retries + 1) * timeout_s
+    emulators.inject("weather", fault, slow_s if fault == "slow" else None)
     with pytest.raises(errors) as e:
-        await wx.read(timeout=0.3)
+        await wx.read(timeout=timeout_s)
     assert e.value.device == "weather"
     emulators.clear("weather")
     obs = await first_good_read(wx)
