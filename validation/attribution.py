@@ -203,6 +203,7 @@ class _Fit:
     area: float = 1.0
     resid: np.ndarray | None = None  #: whitened residual on the fit's mask (exact-noise fits), flattened
     negligible: bool = False  #: significant but physically too small to be what the model lacks
+    cov_block: np.ndarray | None = None  #: block-robust covariance of ``x`` (``_block_cov``), joint fits only
 
     @property
     def pair(self):
@@ -450,14 +451,50 @@ def _joint(prob: _Problem, fits: list[_Fit], mask) -> list[_Fit]:
         c, _ = prob.correction(ch, mask)
         return np.append(r, np.sqrt(max(c + offset, 0.0)))
 
-    x, _, J = _gauss_newton(fun, x0, lo, hi, affine=False, max_iter=4)
+    x, r, J = _gauss_newton(fun, x0, lo, hi, affine=False, max_iter=4)
     cov = np.linalg.pinv(J.T @ J)
+    robust = _block_cov(J, r, mask, prob.m.shape[2])
     out, i = [], 0
     for f, n in zip(fits, sizes):
-        g = dataclasses.replace(f, x=x[i:i + n], cov=cov[i:i + n, i:i + n], resid=None)
+        g = dataclasses.replace(f, x=x[i:i + n], cov=cov[i:i + n, i:i + n], resid=None,
+                                cov_block=None if robust is None else robust[i:i + n, i:i + n])
         out.append(g)
         i += n
     return out
+
+
+#: Side [px] of the square blocks whose residuals ``_block_cov`` takes as independent of each other: wider than
+#: what couples a twin's errors (its sampling at an edge, the PSF's 7 px, a mixed pixel's neighbours), and
+#: small enough that a quick scan holds hundreds.
+BLOCK_PX = 16
+#: Fewer blocks than this say too little of their spread: the model's interval stands alone.
+MIN_BLOCKS = 30
+
+
+def _block_cov(J: np.ndarray, r: np.ndarray, mask: np.ndarray, bands: int, block: int = BLOCK_PX):
+    """Cluster-robust (sandwich) covariance of a least-squares fit, clustered on square blocks of pixels.
+
+    ``J`` ``(n, k)`` and ``r`` ``(n,)``: the whitened residual's Jacobian and residual over ``mask``'s pixels
+    (row-major, ``bands`` a pixel; rows past them, a noise correction, are left out). ``(J^T J)^-1 M
+    (J^T J)^-1`` with ``M`` the sum over blocks of each block's score ``J_b^T r_b`` squared, and the small-sample
+    factor ``G / (G - 1) (n - 1) / (n - k)`` (CR1; Liang and Zeger 1986, Cameron and Miller 2015, eq. 11-12).
+    It holds what the model's noise does not: a twin's own errors that are correlated over neighbouring
+    pixels or trade against a parameter in one part of the scene. None with fewer than ``MIN_BLOCKS``."""
+    lines, samples = np.nonzero(mask)
+    n = len(lines) * bands
+    blocks = (lines // block) * (mask.shape[1] // block + 1) + samples // block
+    ids, of_pixel = np.unique(blocks, return_inverse=True)
+    g_count = len(ids)
+    if g_count < MIN_BLOCKS:
+        return None
+    J, r = J[:n], r[:n]
+    of_row = np.repeat(of_pixel, bands)
+    score = np.stack([np.bincount(of_row, weights=J[:, c] * r, minlength=g_count) for c in range(J.shape[1])],
+                     axis=1)
+    bread = np.linalg.pinv(J.T @ J)
+    k = J.shape[1]
+    factor = g_count / (g_count - 1) * (n - 1) / max(n - k, 1)
+    return factor * bread @ (score.T @ score) @ bread
 
 
 #: Above this many usable open pixels the candidates are screened on blocks of whole lines spread over the
@@ -983,13 +1020,23 @@ def _with_nuisance(prob: _Problem, fits: list[_Fit], cands: list[_Cand], mask) -
     return _joint(prob, fits + added, mask)
 
 
+def _sd(fit: _Fit) -> np.ndarray:
+    """Each parameter's standard deviation: the model's (the noise, inflated by the chi2/dof left and the
+    residual's correlation area), or the block-robust one where the residual's spread over the scene says more."""
+    if fit.cov is None:
+        return np.full(len(fit.x), np.inf)
+    sd = np.sqrt(np.clip(np.diag(fit.cov), 0, None) * fit.phi * fit.area)
+    if fit.cov_block is not None:
+        sd = np.maximum(sd, np.sqrt(np.clip(np.diag(fit.cov_block), 0, None)))
+    return sd
+
+
 def _ci(fit: _Fit, alt: _Fit | None = None) -> dict:
-    """95 % interval of each parameter: the statistical one, widened to hold the fit beside the nuisance
-    effects (``alt``) with its own statistical interval."""
+    """95 % interval of each parameter: the statistical one (``_sd``), widened to hold the fit beside the
+    nuisance effects (``alt``) with its own statistical interval."""
     out = {}
     for f in (fit,) if alt is None else (fit, alt):
-        sd = np.sqrt(np.clip(np.diag(f.cov), 0, None) * f.phi * f.area) if f.cov is not None else \
-            np.full(len(f.x), np.inf)
+        sd = _sd(f)
         for i, k in enumerate(f.cand.keys):
             lo = float(max(f.cand.lo[i], f.x[i] - _Z95 * sd[i]))
             hi = float(min(f.cand.hi[i], f.x[i] + _Z95 * sd[i]))
