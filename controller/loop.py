@@ -246,11 +246,12 @@ def effects_context(rec, inst, model_ctx, sim_dir: Path, radiance):
                  "material2_fraction": image("material2_fraction", float), "scene_radiance": radiance}
     truth = json.loads((sim_dir / "truth.json").read_text())
     names = tuple(truth["materials"][str(i)] for i in range(len(truth["materials"])))
-    psf = (inst.psf_sigma_x_px, inst.psf_sigma_y_px) if model_ctx.effects.psf else None
+    fx = model_ctx.effects
+    psf = (inst.psf_sigma_x_px, inst.psf_sigma_y_px, fx.psf_size) if fx.psf else None
     return Context(shutter_closed=rec.shutter_closed, bias=np.asarray(model_ctx.bias_counts, float),
                    gain=np.asarray(inst.gain, float), wavelength_nm=np.asarray(inst.band_center_nm, float),
                    line_rate_hz=inst.line_rate_hz, material=image("material", int), material_names=names,
-                   noise_covariance=model_ctx.covariance(), range_m=image("range_m", float), psf_sigma_px=psf,
+                   noise_covariance=model_ctx.covariance(), range_m=image("range_m", float), psf_px=psf,
                    **mixed)
 
 

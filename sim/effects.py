@@ -80,9 +80,10 @@ class Context:
     material_fraction: np.ndarray | None = None
     material2: np.ndarray | None = None
     material2_fraction: np.ndarray | None = None
-    #: (sigma_x, sigma_y) [px] of the optical PSF the model's counts already went through: a change made in
-    #: the scene (a material's brightness) spreads as the model's own light did. None: no PSF.
-    psf_sigma_px: tuple | None = None
+    #: (sigma_x, sigma_y, kernel side) [px] of the optical PSF the model's counts already went through
+    #: (``sim.sensor.apply_psf``'s arguments): a change made in the scene (a material's brightness) spreads as
+    #: the model's own light did. None: no PSF.
+    psf_px: tuple[float, float, int] | None = None
     #: (lines, samples, bands) [W m-2 sr-1 um-1] the model's radiance before its PSF (``sim/radiance``): a
     #: material's change is its own sub-samples' light, scaled, then blurred, not its neighbours'.
     scene_radiance: np.ndarray | None = None
@@ -370,10 +371,10 @@ def _material_scale(x, p, ctx, sl, to_rad, from_rad):
     own = ctx._derived.get(key)
     if own is None:  # the fit asks for it at every trial factor: blurred once
         own = material_weight(ctx, p["material"])[sl][:, :, None] * np.asarray(ctx.scene_radiance[sl], float)
-        if ctx.psf_sigma_px is not None:
+        if ctx.psf_px is not None:
             from sim.sensor import apply_psf
 
-            own = apply_psf(own, *ctx.psf_sigma_px)
+            own = apply_psf(own, *ctx.psf_px)
         ctx._derived = {key: own}  # one material at a time: a cube each
     return x + from_rad((p["factor"] - 1.0) * own)
 

@@ -280,7 +280,7 @@ def test_material_scale_scales_the_materials_own_light_then_blurs_it_as_the_mode
     frac[10:20, 5:15] = 1.0
     frac[10:20, 14] = 0.5                                      # the patch's edge column is half pine top
     ctx = Context(**{**{f.name: getattr(ctx, f.name) for f in ctx.__dataclass_fields__.values() if f.init},
-                     "material_fraction": np.where(ctx.material == 1, frac, 0.0), "psf_sigma_px": (0.87, 0.86),
+                     "material_fraction": np.where(ctx.material == 1, frac, 0.0), "psf_px": (0.87, 0.86, 7),
                      "scene_radiance": rad})
     signal = apply_psf(rad, 0.87, 0.86)
     out = apply("material_scale", {"material": "pine_top", "factor": 1.2}, signal, ctx, domain="radiance")
@@ -289,3 +289,23 @@ def test_material_scale_scales_the_materials_own_light_then_blurs_it_as_the_mode
     assert np.allclose(out[open_], want[open_])
     assert np.allclose(out[12, 18], signal[12, 18])            # the roof, past the 7 x 7 kernel: unchanged
     assert out[12, 15, 0] > signal[12, 15, 0]                  # next to the patch: its light spills in
+
+
+def test_material_scale_blurs_with_the_models_own_kernel_side():
+    """A model rendered with an 11 px PSF kernel: the material's change spreads as far as that kernel (to the
+    roof 5 px past the patch), not as far as the default 7 px one."""
+    from sim.sensor import apply_psf
+
+    ctx = context()
+    rad = np.full((LINES, SAMPLES, BANDS), 10.0)
+    frac = np.zeros((LINES, SAMPLES))
+    frac[10:20, 5:15] = 1.0
+    ctx = Context(**{**{f.name: getattr(ctx, f.name) for f in ctx.__dataclass_fields__.values() if f.init},
+                     "material_fraction": np.where(ctx.material == 1, frac, 0.0), "psf_px": (2.0, 2.0, 11),
+                     "scene_radiance": rad})
+    signal = apply_psf(rad, 2.0, 2.0, 11)
+    out = apply("material_scale", {"material": "pine_top", "factor": 1.2}, signal, ctx, domain="radiance")
+    open_ = ~ctx.shutter_closed
+    want = signal + 0.2 * apply_psf(frac[:, :, None] * rad, 2.0, 2.0, 11)
+    assert np.allclose(out[open_], want[open_])
+    assert out[15, 19, 0] > signal[15, 19, 0] + 1e-3           # 5 px past the patch: only the 11 px kernel reaches
