@@ -164,6 +164,11 @@ class Context:
                        range_m=cut(self.range_m), linearisation={k: v[idx] for k, v in self.linearisation.items()},
                        line_index=self.lines[idx])
 
+    def material_name(self, index: int) -> str:
+        """The name of material ``index``; its number where the context names fewer materials."""
+        i = int(index)
+        return self.material_names[i] if 0 <= i < len(self.material_names) else str(i)
+
     def material_index(self, material) -> int:
         if isinstance(material, str):
             if material not in self.material_names:

@@ -232,7 +232,7 @@ def _candidates(names, ctx: Context, used_open: np.ndarray, line_guess: float) -
             for i, c in zip(ids, n):
                 if i < 0 or c < 8:
                     continue
-                label = ctx.material_names[i] if i < len(ctx.material_names) else str(int(i))
+                label = ctx.material_name(i)
                 out.append(_Cand(f"material_scale[{label}]", name, ("factor",), {"material": int(i)},
                                  [np.array([1.0])], np.array([0.25]), np.array([4.0])))
             continue
@@ -528,6 +528,13 @@ def _screening(closed: np.ndarray, valid: np.ndarray):
     return idx, fitted[idx]
 
 
+def delta_bic(delta_ssr: float, phi: float, area: float, k: int, n: int) -> float:
+    """BIC gain of ``k`` parameters that remove ``delta_ssr`` of whitened SSR from ``n`` values: the SSR in
+    units of the chi2/dof left (``phi``) and counted on ``n / area`` independent values (``area`` the residual's
+    correlation area [px])."""
+    return delta_ssr / (phi * area) - k * math.log(n / area)
+
+
 def _folds(shape, mask, block: int) -> list[np.ndarray]:
     li = (np.arange(shape[0]) // block)[:, None]
     si = (np.arange(shape[1]) // block)[None, :]
@@ -577,7 +584,7 @@ class _Selector:
         fit.phi = max(1.0, ssr1 / max(n - k - k_before, 1))
         tl, ts = _corr_area(w if fit.resid is not None else np.where(mask[:, :, None], w, 0.0))
         fit.area = max(1.0, tl * ts)
-        fit.delta_bic = (fit.delta_ssr - fit.extra) / (fit.phi * fit.area) - k * math.log(n / fit.area)
+        fit.delta_bic = delta_bic(fit.delta_ssr - fit.extra, fit.phi, fit.area, k, n)
 
     def _cv(self, fit: _Fit, mask) -> float:
         """Held-out gain: fit on one half of a checkerboard of blocks, score on the other, both ways."""
@@ -667,7 +674,7 @@ class _Selector:
                 ssr_rest, sd_rest, _ = prob.ssr(rest, mask)
                 extra = 3.0 * max(sd_full, sd_rest)
                 f.delta_ssr = ssr_rest - ssr_full
-                f.delta_bic = (f.delta_ssr - extra) / (phi * area) - len(f.x) * math.log(n / area)
+                f.delta_bic = delta_bic(f.delta_ssr - extra, phi, area, len(f.x), n)
                 f.phi, f.area = phi, area
                 if f.delta_bic <= self.bic_threshold and (worst is None or f.delta_bic < worst.delta_bic):
                     worst = f
@@ -904,8 +911,7 @@ def _diagnostics_of(resid, w, prob, ctx, valid) -> dict:
         for i in np.unique(ctx.material[sl]):
             m = (ctx.material[sl] == i) & valid[sl]
             if i >= 0 and m.any():
-                name = ctx.material_names[i] if i < len(ctx.material_names) else str(int(i))
-                mats[name] = float(pix[sl][m].mean())
+                mats[ctx.material_name(i)] = float(pix[sl][m].mean())
         out["chi2_dof_by_material"] = mats
         dist = _edge_distance(ctx.material[sl])
         bins = {"0-1px": dist <= 1, "1-2px": (dist > 1) & (dist <= 2), "2-4px": (dist > 2) & (dist <= 4),
@@ -1048,7 +1054,7 @@ def _effect_entry(fit: _Fit, ctx: Context, alt: _Fit | None = None) -> dict:
     params = fit.cand.params(fit.x)
     if "material" in params:
         i = params["material"]
-        params["material"] = ctx.material_names[i] if i < len(ctx.material_names) else str(i)
+        params["material"] = ctx.material_name(i)
     entry = {"name": fit.cand.name, "params": params, "ci": _ci(fit, alt), "ci_statistical": _ci(fit),
              "delta_bic": fit.delta_bic, "delta_ssr": fit.delta_ssr, "cv_gain": fit.cv_gain}
     if alt is not None:
