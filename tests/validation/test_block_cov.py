@@ -64,3 +64,48 @@ def test_covers_where_the_residual_is_correlated_in_blocks():
     # Binomial(200, 0.95): 0.90 is 3.2 standard deviations below; the model's sd is ~1/6 of the truth's.
     assert robust_hits / draws >= 0.90
     assert model_hits / draws < 0.6
+
+
+def twin_with_block_errors(seed, lines=192, samples=128, bands=6, dark=16, stray=7.0, error_sd=1.5):
+    """(ctx, measured, synthetic, synthetic noise) counts: a textured scene whose twin is off by a smooth field
+    that varies from block to block (as a twin's sampling at edges and its mixed pixels are), the same shape in
+    every band; the measurement holds stray light of ``stray`` counts while the shutter is open."""
+    from scipy import ndimage
+
+    from sim.effects import Context
+    from sim.sensor import correlated_noise
+
+    rng = np.random.default_rng(seed)
+    closed = np.zeros(lines, bool)
+    closed[:dark] = closed[-dark:] = True
+    wl = np.linspace(450.0, 900.0, bands)
+    bias = np.full(bands, 200.0)
+    cov = np.diag(np.full(bands, 4.0))
+    tex = ndimage.gaussian_filter(rng.standard_normal((lines, samples)), 2.0)
+    clean = bias + (150.0 + 40.0 * tex / tex.std())[:, :, None] * np.linspace(0.8, 1.2, bands)
+    field = ndimage.gaussian_filter(rng.standard_normal((lines, samples)), 4.0)
+    twin_error = (error_sd * field / field.std())[:, :, None] * np.ones(bands)
+    clean[closed] = bias
+    twin_error[closed] = 0.0
+    noise = correlated_noise(clean.shape, cov, rng)
+    synthetic = clean + twin_error + noise
+    measured = clean + np.where(closed, 0.0, stray)[:, None, None] + correlated_noise(clean.shape, cov, rng)
+    ctx = Context(shutter_closed=closed, bias=bias, gain=np.full(bands, 0.1), wavelength_nm=wl,
+                  noise_covariance=cov)
+    return ctx, measured, synthetic, noise
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_stray_light_interval_holds_it_beside_a_twin_with_correlated_errors(seed):
+    """The twin's own errors, correlated over neighbouring pixels, move the stray light fitted by several of
+    the noise's standard errors; the reported interval holds the level added. The model's own interval (the
+    noise inflated by chi2/dof and the residual's correlation area, about +-0.055 counts here) missed 7.0 at
+    five of seeds 0-5 when tried; the block-robust one, about +-0.2, holds it at all six."""
+    from validation.attribution import attribute
+
+    ctx, measured, synthetic, noise = twin_with_block_errors(seed)
+    result = attribute(measured, synthetic, ctx, candidates=("stray_light",), synthetic_noise=noise)
+    (sl,) = [e for e in result.effects if e["name"] == "stray_light"]
+    lo, hi = sl["ci"]["counts"]
+    assert lo <= 7.0 <= hi, (sl["params"], sl["ci"])
+    assert hi - lo < 1.0  # and still says something
