@@ -107,12 +107,15 @@ class TruthSpec:
     angle_range_deg: tuple[float, float]  #: turntable angles the panorama must cover
     seed: int = 0
     #: The world's own sampling, as near the scene's exact light as a pixel budget allows: 8 x 8 cell centres a
-    #: pixel, 4 background rays each (256 a pixel, as many as 4 x 4 at 16 gave, at 1.3 x its rays). At 4 x 4
-    #: clean records held chi2/dof 1.15 against their twin even with the twin's own sampling variance in the
-    #: weights, most of it spread evenly over grass, soil and needles (0.14 above 1): the world's own
-    #: sampling error, which no real scene has.
+    #: pixel, 16 background rays each (1024 a pixel). At 4 x 4 clean records held chi2/dof 1.15 against their
+    #: twin even with the twin's own sampling variance in the weights, most of it spread evenly over grass,
+    #: soil and needles (0.14 above 1): the world's own sampling error, which no real scene has. At 8 x 8 with
+    #: 4 rays (256 a pixel, 9/16 of the twin's 3 x 3 x 16 background-ray variance) the bright, open materials
+    #: still held it: a clean record's open lines at 1.024 against 0.996 with the twin's variance taken
+    #: 1 + 9/16 times; 16 rays brought them to 1.018 (seed 5; lines 83-87 left out), and the quick collection
+    #: took 73 s against 77 s with 4 (one run each: the pre-render is a small part of it).
     subsamples: int = 8
-    sky_rays: int = 4
+    sky_rays: int = 16
     #: The sun's motion (``TruthWorld.sun_rate``): the panorama rendered again ``sun_step_s`` after
     #: ``time_utc``, the same draws at the same sampling (one ray a pixel at both times, 1 and 2 x 2 a pixel,
     #: left 2.4 and 1.3 counts RMS of sampling error in a line 15 s on: its shadow edges flip whole pixels).
