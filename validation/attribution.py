@@ -1093,8 +1093,67 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     list; default all); the effects found are applied to every band of
     ``model_counts_after``.
     """
-    rel = settings.relevance
-    bic_threshold, edge_lines = settings.bic_threshold, settings.edge_lines
+    inp = _inputs(measured_counts, synthetic_counts, ctx, candidates, settings.edge_lines, synthetic_noise,
+                  valid, bands, pixel_variance, pixel_covariance)
+    if rerender is not None and "sun_azimuth" in candidates:
+        step = (rerender_step or {}).get("sun_azimuth", 2.0)
+        inp = inp.linearised("sun_azimuth", linearise("sun_azimuth", rerender, step))
+    prob = _Problem(inp.m, inp.s, inp.ctx, inp.noise, seed, inp.pixel_variance, inp.pixel_covariance)
+    cands = _candidates(candidates, inp.ctx, inp.valid, inp.coreg["line_shift_px"])
+    diagnostics = {"coregistration": inp.coreg, "fit_bands": inp.fit_bands.tolist(),
+                   "edge_lines": int(settings.edge_lines)}
+    found = _search(inp, prob, cands, settings, negligible, seed, "missing_object" in candidates, diagnostics)
+    after = _after(inp, prob, found)
+    beside = _with_nuisance(prob, found.fits, cands, found.used)
+    alts = beside[:len(found.fits)] if beside else [None] * len(found.fits)
+    effects = [_effect_entry(f, inp.ctx_full, a) for f, a in zip(found.fits, alts)]
+    effects += [_object_entry(b, fill, after.model_full) for b, fill in zip(found.blobs, after.fills)]
+    if "noise" in candidates:
+        nt = _noise_test(prob, inp.m, inp.ctx, settings.bic_threshold)
+        diagnostics["noise_test"] = nt
+        lo, hi = EFFECTS["noise"].bounds["scale"]
+        if nt["delta_bic"] > settings.bic_threshold and lo <= nt["scale"] <= hi:
+            effects.append({"name": "noise", "params": {"scale": nt["scale"]}, "ci": {"scale": nt["ci"]},
+                            "delta_bic": nt["delta_bic"], "against": nt["against"]})
+    if "sun_azimuth" in inp.ctx.linearisation and rerender is not None:
+        checks = _linearisation_check(inp, found.fits, rerender)
+        if checks:
+            diagnostics["linearisation_check"] = checks
+    unexplained = _residual_report(inp, prob, found, after, beside, bias_pixels, diagnostics)
+    return AttributionResult(effects=jsonable(effects), unexplained=jsonable(unexplained),
+                             model_counts_after=after.model_after_full, chi2_dof_before=after.chi2_before,
+                             chi2_dof_after=after.chi2_after, diagnostics=jsonable(diagnostics),
+                             objects=after.objects)
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    """The checked cubes: on every band (``*_full``, ``ctx_full``) and on the fitted bands (``m``, ``s``,
+    ``noise``, ``ctx``), the pixels used (``valid``: finite, past the edge lines) and the coregistration."""
+
+    m_full: np.ndarray
+    s_full: np.ndarray
+    noise_full: np.ndarray | None
+    fit_bands: np.ndarray
+    m: np.ndarray
+    s: np.ndarray
+    noise: np.ndarray | None
+    valid: np.ndarray
+    ctx_full: Context
+    ctx: Context
+    pixel_variance: np.ndarray | None
+    pixel_covariance: np.ndarray | None
+    coreg: dict
+
+    def linearised(self, name: str, derivative: np.ndarray) -> "_Inputs":
+        """The same inputs with a scene effect's derivative cube (every band) in both contexts."""
+        full = dataclasses.replace(self.ctx_full, linearisation={**self.ctx_full.linearisation, name: derivative})
+        return dataclasses.replace(self, ctx_full=full, ctx=full.select_bands(self.fit_bands))
+
+
+def _inputs(measured_counts, synthetic_counts, ctx: Context, candidates, edge_lines: int, synthetic_noise,
+            valid, bands, pixel_variance, pixel_covariance) -> _Inputs:
+    """``attribute``'s arguments checked (a ValueError naming the one that is wrong) and cut to the fitted bands."""
     m_full = np.asarray(measured_counts, np.float64)
     s_full = np.asarray(synthetic_counts, np.float64)
     noise_full = None if synthetic_noise is None else np.asarray(synthetic_noise, np.float64)
@@ -1110,156 +1169,176 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     unknown = [c for c in candidates if c not in EFFECTS]
     if unknown:
         raise ValueError(f"candidates: {unknown[0]!r} is not one of {', '.join(EFFECTS)}")
-    closed = ctx.shutter_closed
-    if closed.shape != (m_full.shape[0],):
-        raise ValueError(f"ctx.shutter_closed: {closed.shape} for {m_full.shape[0]} lines")
+    if ctx.shutter_closed.shape != (m_full.shape[0],):
+        raise ValueError(f"ctx.shutter_closed: {ctx.shutter_closed.shape} for {m_full.shape[0]} lines")
     m, s = m_full[:, :, fit_bands], s_full[:, :, fit_bands]
-    synthetic_noise = None if noise_full is None else noise_full[:, :, fit_bands]
     valid = np.ones(m.shape[:2], bool) if valid is None else np.asarray(valid, bool)
     valid = valid & np.isfinite(m).all(axis=2) & np.isfinite(s).all(axis=2)
     sl = ctx.open_lines
     if edge_lines > 0:
         valid[sl.start:sl.start + edge_lines] = False
         valid[max(sl.stop - edge_lines, sl.start):sl.stop] = False
-    coreg = coregister(m[sl], s[sl])
-    diagnostics = {"coregistration": coreg, "fit_bands": fit_bands.tolist(), "edge_lines": int(edge_lines)}
-
-    linear_checks = {}
-    if rerender is not None and "sun_azimuth" in candidates:
-        step = (rerender_step or {}).get("sun_azimuth", 2.0)
-        ctx = dataclasses.replace(ctx, linearisation={**ctx.linearisation,
-                                                      "sun_azimuth": linearise("sun_azimuth", rerender, step)})
-    ctx_full = ctx
-    ctx = ctx_full.select_bands(fit_bands)
     if pixel_covariance is not None:
         pixel_covariance = np.asarray(pixel_covariance, float)
         if pixel_covariance.shape != (m_full.shape[2],) * 2:
             raise ValueError(f"pixel_covariance: shape {pixel_covariance.shape}, "
                              f"not ({m_full.shape[2]}, {m_full.shape[2]})")
         pixel_covariance = pixel_covariance[np.ix_(fit_bands, fit_bands)]
-    prob = _Problem(m, s, ctx, synthetic_noise, seed, pixel_variance, pixel_covariance)
-    bands = m.shape[2]
-    cands = _candidates(candidates, ctx, valid, coreg["line_shift_px"])
-    table = []
+    return _Inputs(m_full, s_full, noise_full, fit_bands, m, s,
+                   None if noise_full is None else noise_full[:, :, fit_bands], valid, ctx,
+                   ctx.select_bands(fit_bands), None if pixel_variance is None else np.asarray(pixel_variance, float),
+                   pixel_covariance, coregister(m[sl], s[sl]))
+
+
+@dataclass(frozen=True)
+class _Found:
+    """What the search chose: the global effects' joint fits, the localised misfits (blobs), the pixels left
+    for the global fits once the blobs are masked, and every candidate's row of every round."""
+
+    fits: list
+    blobs: list
+    used: np.ndarray
+    table: list
+
+
+def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negligible, seed: int,
+            objects: bool, diagnostics: dict) -> _Found:
+    """Forward selection and backward elimination of the global effects (forward on blocks of lines for a
+    large scan, ``_screening``), then up to two rounds of localised misfits, each masked and the selection
+    redone from the effects already chosen."""
+    rel, bands = settings.relevance, inp.m.shape[2]
     selector = _Selector(prob, cands, settings, negligible)
-
-    ssr_before, _, w_before = prob.ssr([], valid)
-    n_all = int(valid.sum()) * bands
-    chi2_before = ssr_before / n_all
-
-    used = valid.copy()
-    screen = _screening(closed, valid)
+    used = inp.valid.copy()
+    screen = _screening(inp.ctx.shutter_closed, inp.valid)
     if screen is not None:
         keep, fitted = screen
-        sub_noise = None if synthetic_noise is None else synthetic_noise[keep]
-        sub_pv = None if pixel_variance is None else np.asarray(pixel_variance, float)[keep]
-        screener = _Selector(_Problem(m[keep], s[keep], ctx.take_lines(keep), sub_noise, seed, sub_pv,
-                                      pixel_covariance), cands, settings, negligible)
-        diagnostics["screening"] = {"lines": int(len(keep)), "of_lines": int(len(closed)),
+        sub_noise = None if inp.noise is None else inp.noise[keep]
+        sub_pv = None if inp.pixel_variance is None else inp.pixel_variance[keep]
+        screener = _Selector(_Problem(inp.m[keep], inp.s[keep], inp.ctx.take_lines(keep), sub_noise, seed, sub_pv,
+                                      inp.pixel_covariance), cands, settings, negligible)
+        diagnostics["screening"] = {"lines": int(len(keep)), "of_lines": int(len(inp.ctx.shutter_closed)),
                                     "fitted_lines": int(fitted.sum())}
 
     def select(start=()):
-        """Forward selection and backward elimination (forward on the screening lines when there are any)."""
         if screen is None:
             return selector.run(used, start=start)
         chosen, rows = screener.run(used[keep] & fitted[:, None], start=start)
         return selector.refit(chosen, used), [{**row, "screened": True} for row in rows]
 
-    fits, t = select()
-    table += t
-    blobs = []
-    if "missing_object" in candidates:
-        for _ in range(2):
-            chain = [f.pair for f in fits]
-            model = prob.model(chain)
-            phi = max(1.0, float((prob.white(m - model)[used] ** 2).sum()) / max(used.sum() * bands, 1))
-            found = _blobs(prob, model, ctx, used, phi, bic_threshold, min_contrast=rel.min_contrast,
-                           min_area_px=rel.min_area_px, min_sigma=rel.min_sigma)
-            if not found:
-                break
-            blobs += found
-            for b in found:
-                used &= ~ndimage.binary_dilation(b["mask"], iterations=2)
-            fits, t = select(start=fits)
-            table += t
+    fits, table = select()
+    blobs: list = []
+    for _ in range(2 if objects else 0):
+        model = prob.model([f.pair for f in fits])
+        phi = max(1.0, float((prob.white(inp.m - model)[used] ** 2).sum()) / max(used.sum() * bands, 1))
+        new = _blobs(prob, model, inp.ctx, used, phi, settings.bic_threshold, min_contrast=rel.min_contrast,
+                     min_area_px=rel.min_area_px, min_sigma=rel.min_sigma)
+        if not new:
+            break
+        blobs += new
+        for b in new:
+            used &= ~ndimage.binary_dilation(b["mask"], iterations=2)
+        fits, rows = select(start=fits)
+        table += rows
+    return _Found(fits, blobs, used, table)
 
-    chain = [f.pair for f in fits]
-    base_full = s_full - noise_full if noise_full is not None else s_full
-    model_full = apply_all(chain, base_full, ctx_full)
-    if noise_full is not None:
-        model_full += noise_full
-    patch_full = np.zeros(m_full.shape)
+
+@dataclass(frozen=True)
+class _After:
+    """The twin with the chosen effects and the blobs' fills (``model_after_full``, every band), its whitened
+    residual on the fitted bands, and chi2/dof before and after."""
+
+    model_full: np.ndarray       #: the twin with the global effects only
+    patch_full: np.ndarray       #: the blobs' fills, added to it
+    model_after_full: np.ndarray
+    w_before: np.ndarray
+    w_after: np.ndarray
+    chi2_before: float
+    chi2_after: float
+    k_total: int
+    fills: list
+    objects: list
+
+
+def _after(inp: _Inputs, prob: _Problem, found: _Found) -> _After:
+    chain = [f.pair for f in found.fits]
+    noise = inp.noise_full
+    model_full = apply_all(chain, inp.s_full - noise if noise is not None else inp.s_full, inp.ctx_full)
+    if noise is not None:
+        model_full += noise
+    signal_full = model_full - noise if noise is not None else model_full
+    above_full = signal_full - inp.ctx_full.bias_cube(inp.m_full.shape[0])
+    patch_full = np.zeros(inp.m_full.shape)
     fills, objects = [], []
-    signal_full = model_full - noise_full if noise_full is not None else model_full
-    above_full = signal_full - ctx_full.bias_cube(m_full.shape[0])
-    for b in blobs:
-        fill = _blob_fill(b, m_full, model_full, signal_full, ctx_full)
+    for b in found.blobs:
+        fill = _blob_fill(b, inp.m_full, model_full, signal_full, inp.ctx_full)
         patch_full += fill["patch"]
         fills.append(fill)
         objects.append(object_patch(fill["patch"], b["region"], above_full))
     model_after_full = model_full + patch_full
-    model_after = model_after_full[:, :, fit_bands]
-    w_after = prob.white(m - model_after)
+    valid, bands = inp.valid, inp.m.shape[2]
+    n_all = int(valid.sum()) * bands
+    ssr_before, _, w_before = prob.ssr([], valid)
+    w_after = prob.white(inp.m - model_after_full[:, :, inp.fit_bands])
     ssr_after = float((w_after[valid] ** 2).sum()) + prob.correction(chain, valid)[0]
-    k_total = sum(len(f.x) for f in fits) + len(blobs) * (bands + 3)
-    chi2_after = ssr_after / max(n_all - k_total, 1)
+    k_total = sum(len(f.x) for f in found.fits) + len(found.blobs) * (bands + 3)
+    return _After(model_full, patch_full, model_after_full, w_before, w_after, float(ssr_before / n_all),
+                  float(ssr_after / max(n_all - k_total, 1)), k_total, fills, objects)
 
-    beside = _with_nuisance(prob, fits, cands, used)
-    alts = beside[:len(fits)] if beside else [None] * len(fits)
-    effects = [_effect_entry(f, ctx_full, a) for f, a in zip(fits, alts)]
-    for b, fill in zip(blobs, fills):
-        effects.append({"name": "missing_object",
-                        "params": {"line": b["line"], "sample": b["sample"], "area_px": b["area_px"],
-                                   "radius_px": math.sqrt(b["area_px"] / math.pi), "contrast": b.get("contrast", 0.0),
-                                   "sigma": b.get("sigma", 0.0)},
-                        "ci": {"line": [float(b["lines"][0]), float(b["lines"][1])],
-                               "sample": [float(b["samples"][0]), float(b["samples"][1])]},
-                        "delta_bic": b["delta_bic"], "kind": b["kind"],
-                        "spectrum_radiance": fill["spectrum"].tolist(),
-                        "contrast_counts": (fill["counts"] - model_full[b["mask"]].mean(axis=0)).tolist()
-                        if b["kind"] != "added" else fill["counts"].tolist()})
-    if "noise" in candidates:
-        nt = _noise_test(prob, m, ctx, bic_threshold)
-        diagnostics["noise_test"] = nt
-        lo, hi = EFFECTS["noise"].bounds["scale"]
-        if nt["delta_bic"] > bic_threshold and lo <= nt["scale"] <= hi:
-            effects.append({"name": "noise", "params": {"scale": nt["scale"]}, "ci": {"scale": nt["ci"]},
-                            "delta_bic": nt["delta_bic"], "against": nt["against"]})
 
-    if "sun_azimuth" in ctx.linearisation and rerender is not None:
-        for f in fits:
-            if f.cand.name == "sun_azimuth" and f.x[0] != 0:
-                exact = np.asarray(rerender("sun_azimuth", {"d_phi_deg": float(f.x[0])}), float) - s
-                lin = float(f.x[0]) * ctx.linearisation["sun_azimuth"]
-                linear_checks["sun_azimuth"] = {
-                    "relative_error": float(np.linalg.norm(exact - lin) / (np.linalg.norm(exact) or 1.0))}
-    if linear_checks:
-        diagnostics["linearisation_check"] = linear_checks
+def _object_entry(b: dict, fill: dict, model_full: np.ndarray) -> dict:
+    """A localised misfit's entry: where and how large, its fill's spectrum and its contrast to the model."""
+    return {"name": "missing_object",
+            "params": {"line": b["line"], "sample": b["sample"], "area_px": b["area_px"],
+                       "radius_px": math.sqrt(b["area_px"] / math.pi), "contrast": b.get("contrast", 0.0),
+                       "sigma": b.get("sigma", 0.0)},
+            "ci": {"line": [float(b["lines"][0]), float(b["lines"][1])],
+                   "sample": [float(b["samples"][0]), float(b["samples"][1])]},
+            "delta_bic": b["delta_bic"], "kind": b["kind"],
+            "spectrum_radiance": fill["spectrum"].tolist(),
+            "contrast_counts": (fill["counts"] - model_full[b["mask"]].mean(axis=0)).tolist()
+            if b["kind"] != "added" else fill["counts"].tolist()}
 
-    resid_before, resid_after = m - s, m - model_after
-    diag_before = _diagnostics(resid_before, w_before, prob, ctx, valid)
-    diag_after = _diagnostics(resid_after, w_after, prob, ctx, valid)
+
+def _linearisation_check(inp: _Inputs, fits, rerender) -> dict:
+    """How far the linearised scene effect is from the twin re-rendered at the fitted value (relative norm)."""
+    checks = {}
+    for f in fits:
+        if f.cand.name == "sun_azimuth" and f.x[0] != 0:
+            exact = np.asarray(rerender("sun_azimuth", {"d_phi_deg": float(f.x[0])}), float) - inp.s
+            lin = float(f.x[0]) * inp.ctx.linearisation["sun_azimuth"]
+            checks["sun_azimuth"] = {
+                "relative_error": float(np.linalg.norm(exact - lin) / (np.linalg.norm(exact) or 1.0))}
+    return checks
+
+
+def _residual_report(inp: _Inputs, prob: _Problem, found: _Found, after: _After, beside, bias_pixels,
+                     diagnostics: dict) -> dict:
+    """The test for what is left unexplained (beside the nuisance effects, which the library does explain),
+    and the before/after diagnostics written into ``diagnostics``."""
+    m, ctx, valid = inp.m, inp.ctx, inp.valid
+    n_all = int(valid.sum()) * m.shape[2]
+    resid_before, resid_after = m - inp.s, m - after.model_after_full[:, :, inp.fit_bands]
+    diag_before = _diagnostics(resid_before, after.w_before, prob, ctx, valid)
+    diag_after = _diagnostics(resid_after, after.w_after, prob, ctx, valid)
     bias_cov_white = None
     if bias_pixels and ctx.noise_covariance is not None:
         bias_cov_white = prob.wt.T @ np.asarray(ctx.noise_covariance, float) @ prob.wt / bias_pixels
-    w_test, chi2_test = w_after, chi2_after
-    if beside:  # tested beside the nuisance effects too: they are the library's, only too small to report
-        w_test = prob.white(m - prob.model([f.pair for f in beside]) - patch_full[:, :, fit_bands])
-        k_test = k_total + sum(len(f.x) for f in beside[len(fits):])
-        chi2_test = float((w_test[valid] ** 2).sum()) / max(n_all - k_test, 1)
-        diagnostics["nuisance"] = [{"name": f.cand.name, "params": f.cand.params(f.x)} for f in beside[len(fits):]]
+    w_test, chi2_test = after.w_after, after.chi2_after
+    if beside:
+        extra = beside[len(found.fits):]
+        w_test = prob.white(m - prob.model([f.pair for f in beside]) - after.patch_full[:, :, inp.fit_bands])
+        chi2_test = float((w_test[valid] ** 2).sum()) / max(n_all - after.k_total - sum(len(f.x) for f in extra), 1)
+        diagnostics["nuisance"] = [{"name": f.cand.name, "params": f.cand.params(f.x)} for f in extra]
     unexplained = _unexplained(w_test, resid_after, chi2_test, ctx, valid, diag_after, bias_cov_white)
     cov = prob.cov_resid
     diagnostics.update({
-        "before": diag_before, "after": diag_after, "candidates": table,
+        "before": diag_before, "after": diag_after, "candidates": found.table,
         "rms_counts_before": _rms(resid_before, ctx, valid), "rms_counts_after": _rms(resid_after, ctx, valid),
         "rms_radiance_before": _rms(resid_before, ctx, valid, ctx.gain),
         "rms_radiance_after": _rms(resid_after, ctx, valid, ctx.gain),
         "noise_floor_counts": float(np.sqrt(np.diag(cov).mean())),
         "noise_floor_radiance": float(np.sqrt((ctx.gain ** 2 * np.diag(cov)).mean())),
         "n_samples": n_all, "exact_noise": prob.exact,
-        "blobs_masked_px": int((valid & ~used).sum()),
+        "blobs_masked_px": int((valid & ~found.used).sum()),
     })
-    return AttributionResult(effects=jsonable(effects), unexplained=jsonable(unexplained),
-                             model_counts_after=model_after_full, chi2_dof_before=float(chi2_before),
-                             chi2_dof_after=float(chi2_after), diagnostics=jsonable(diagnostics), objects=objects)
+    return unexplained
