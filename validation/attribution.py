@@ -31,7 +31,10 @@ Method:
    The honest sample size: with ``phi`` the chi2/dof left after the fit and
    ``A`` the correlation area (integrated autocorrelation along lines times
    along samples) of that residual, ``delta_bic = delta_SSR / (phi A) - k
-   ln(n / A)``; a residual still full of structure earns little.
+   ln(n / A)``; a residual still full of structure earns little. A parameter's
+   95 % interval takes the larger of that model's standard deviation and a
+   block-robust (cluster sandwich) one over square blocks of pixels, which
+   holds the twin's own errors that are correlated in space (``_block_cov``).
 4. *Localised* misfits (objects the model lacks) are found RX-like: the local
    3 x 3 mean of the whitened residual vectors, its squared norm against the
    chi-square tail at a family-wise false-alarm rate, hysteresis-grown blobs,
