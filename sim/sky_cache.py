@@ -279,6 +279,15 @@ _DRAW_BLOCK = 64
 
 
 @njit(cache=True, inline="always")
+def _cosine_direction(v1, v2):
+    """A cosine-weighted direction ``(x, y, z)`` in a texel's frame (z along its normal) from two uniform draws
+    (Malley's method: a uniform point of the unit disk, the azimuth through ``_turn``, lifted to the hemisphere)."""
+    r = np.sqrt(v1)
+    cp, sp = _turn(v2)
+    return r * cp, r * sp, np.sqrt(max(0.0, 1.0 - v1))
+
+
+@njit(cache=True, inline="always")
 def _block_draws(ids, i0, m, k, s, h, u1, u2):
     """The ``k`` ray draws (two uniforms each, hashed from the seed and the texel) of texels ``ids[i0:i0 + m]``
     into rows 0..m-1 of ``u1``, ``u2``. Each texel's hashes form a serial chain; stepping ``m`` chains at once
@@ -320,11 +329,7 @@ def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_
             for j in range(k):
                 if mat[i, j] >= 0:
                     continue
-                v1 = u1[q, j]
-                r = np.sqrt(v1)
-                cp, sp = _turn(u2[q, j])
-                x, y = r * cp, r * sp
-                z = np.sqrt(max(0.0, 1.0 - v1))
+                x, y, z = _cosine_direction(u1[q, j], u2[q, j])
                 dz = x * tz + y * bz + z * nz
                 if dz <= 0:
                     continue
@@ -354,11 +359,7 @@ def _texel_rays(ids, k, seed, faces, V, fn, edge, O_out, D_out):
             eps = 4.0 * (1e-4 + 4e-7 * (abs(px) + abs(py) + abs(pz)))
             ox, oy, oz = px + eps * nx, py + eps * ny, pz + eps * nz
             for j in range(k):
-                v1 = u1[q, j]
-                r = np.sqrt(v1)
-                cp, sp = _turn(u2[q, j])
-                x, y = r * cp, r * sp
-                z = np.sqrt(max(0.0, 1.0 - v1))
+                x, y, z = _cosine_direction(u1[q, j], u2[q, j])
                 o = i * k + j
                 O_out[o, 0], O_out[o, 1], O_out[o, 2] = ox, oy, oz
                 D_out[o, 0] = x * tx + y * bx + z * nx
