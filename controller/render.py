@@ -163,7 +163,11 @@ def _client(workers: int, scheduler: str | None):
 
     # distributed gives its workers MALLOC_TRIM_THRESHOLD_=65536, which returns memory to the system after
     # every line's temporaries (~20 % of a line's time in system calls); keep large blocks mapped instead.
-    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 1 << 30})
+    # numpy asks for transparent huge pages for arrays of 4 MB and more; where the kernel compacts memory to
+    # find them (defrag "madvise", as on this project's VMs) a fresh 200 MB array took 2.9 s instead of 0.09 s,
+    # and a worker's first chunk (world, path tables, the sky cache) 7.5 s instead of 1.7 s (measured).
+    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 1 << 30,
+                     "distributed.nanny.pre-spawn-environ.NUMPY_MADVISE_HUGEPAGE": "0"})
     if scheduler:
         return Client(scheduler, timeout="30s"), None
     # The scheduler serves its health/metrics routes even without a dashboard: a free loopback port, not 8787.
@@ -188,6 +192,88 @@ def _flush(a) -> None:
         a.flush()
 
 
+def _outputs(out: Path) -> dict[str, np.ndarray]:
+    """The twin's files in ``out`` (made by ``render_to``), memory-mapped for writing: radiance, raw, truth."""
+    return {k: envi.open_cube(out / f"{k}.hdr", mode="r+") for k in ("radiance", "raw", *TRUTH_IMAGES)}
+
+
+def _store_lines(files: dict[str, np.ndarray], idx, part: dict[str, np.ndarray]) -> None:
+    files["radiance"][idx] = part["radiance"]
+    for k in TRUTH_IMAGES:
+        files[k][idx, :, 0] = part[k]
+
+
+def _store_counts(files: dict[str, np.ndarray], lo: int, result) -> list[int]:
+    """Write a block's counts; the lines of it that hold a saturated sample."""
+    counts, sat = result
+    files["raw"][lo:lo + len(counts)] = counts
+    return (lo + np.flatnonzero(sat.any(axis=(1, 2)))).tolist()
+
+
+def render_into(ctx: RenderContext, idx: list[int], out: str) -> None:
+    """A local worker's task: render lines ``idx`` and write them straight into the twin's files in ``out``
+    (the same machine's page cache: no radiance travels back through the scheduler)."""
+    _store_lines(_outputs(Path(out)), idx, render_lines(ctx, idx))
+
+
+def counts_into(ctx: RenderContext, out: str, lo: int, hi: int) -> list[int]:
+    """A local worker's task: the counts of lines ``[lo, hi)`` from the radiance in ``out``, written there; the
+    saturated lines."""
+    files = _outputs(Path(out))
+    return _store_counts(files, lo, counts_lines(ctx, files["radiance"], lo, hi))
+
+
+def _distributed(client, ctx: RenderContext, out: Path, chunks, blocks, files, local: bool, log) -> tuple[float, list]:
+    """Render the chunks and make the counts of each block on the cluster; (render seconds, saturated lines).
+
+    The counts of a block go to the workers as soon as the radiance they read (the block and the PSF's halo)
+    is in, so the electronics run while the rest still renders instead of serially after it. ``local``: the
+    workers share this machine and write into ``out`` themselves; otherwise results come back here."""
+    from dask.distributed import as_completed
+
+    t0 = time.perf_counter()
+    missing = scene_lines(ctx).copy()  # radiance still to come (dark lines beyond the PSF's reach need none)
+    pending, saturated = list(blocks), []
+    shipped = client.scatter(ctx, broadcast=True)
+    if local:
+        futures = {client.submit(render_into, shipped, idx, str(out), pure=False): ("radiance", idx) for idx in chunks}
+    else:
+        futures = {client.submit(render_lines, shipped, idx, pure=False): ("radiance", idx) for idx in chunks}
+    queue = as_completed(futures)
+
+    def submit_ready():
+        for lo, hi in [b for b in pending if not missing[slice(*counts_window(ctx, *b))].any()]:
+            pending.remove((lo, hi))
+            if local:
+                f = client.submit(counts_into, shipped, str(out), lo, hi, pure=False, priority=1)
+            else:
+                w0, w1 = counts_window(ctx, lo, hi)
+                block = client.scatter(np.array(files["radiance"][w0:w1]))  # as data, not inside the task graph
+                f = client.submit(counts_lines, shipped, block, lo, hi, w0, pure=False, priority=1)
+            futures[f] = ("counts", lo)
+            queue.add(f)
+
+    submit_ready()
+    t_render, done = (0.0 if not chunks else None), 0
+    for fut in queue:
+        kind, key = futures.pop(fut)
+        result = fut.result()
+        if kind == "counts":
+            saturated += result if local else _store_counts(files, key, result)
+            continue
+        if not local:
+            _store_lines(files, key, result)
+        missing[key] = False
+        done += 1
+        log(f"render: {done}/{len(chunks)} chunks")
+        if done == len(chunks):
+            t_render = time.perf_counter() - t0
+        submit_ready()
+    if pending:
+        raise RuntimeError(f"render: counts of lines {pending[0]} never became ready")
+    return t_render, saturated
+
+
 def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str | None = None,
               chunk_lines: int | None = None, log=None) -> dict:
     """Render ``ctx`` into the folder ``out`` (radiance, raw, truth images). Returns timing figures."""
@@ -196,84 +282,35 @@ def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str
     L, S, B = ctx.lines, inst.pixels_per_line, inst.bands
     out.mkdir(parents=True, exist_ok=True)
     wl = dict(wavelength_nm=inst.band_center_nm, fwhm_nm=inst.band_fwhm_nm)
-    rad = _create(out / "radiance.hdr", L, S, B, np.float32, description="microscene synthetic radiance", **wl)
-    truth = {k: _create(out / f"{k}.hdr", L, S, 1, dtype, description=f"microscene truth: {k}")
-             for k, (dtype, _) in TRUTH_IMAGES.items()}
+    files = {"radiance": _create(out / "radiance.hdr", L, S, B, np.float32,
+                                 description="microscene synthetic radiance", **wl)}
     for k, (dtype, fill) in TRUTH_IMAGES.items():
-        truth[k][:] = fill
-    raw = _create(out / "raw.hdr", L, S, B, np.uint16, description="microscene synthetic raw counts",
-                  bbl=None, **wl)
+        files[k] = _create(out / f"{k}.hdr", L, S, 1, dtype, description=f"microscene truth: {k}")
+        files[k][:] = fill
+    files["raw"] = _create(out / "raw.hdr", L, S, B, np.uint16, description="microscene synthetic raw counts",
+                           bbl=None, **wl)
     chunks = _chunks(ctx, workers, chunk_lines)
     blocks = [(lo, min(L, lo + COUNTS_BLOCK_LINES)) for lo in range(0, L, COUNTS_BLOCK_LINES)]
-    saturated_lines: list[int] = []
     t0 = time.perf_counter()
-
-    def store(idx, part):
-        rad[idx] = part["radiance"]
-        for k in TRUTH_IMAGES:
-            truth[k][idx, :, 0] = part[k]
-
-    def store_counts(lo, result):
-        counts, sat = result
-        raw[lo:lo + len(counts)] = counts
-        saturated_lines.extend((lo + np.flatnonzero(sat.any(axis=(1, 2)))).tolist())
-
-    done = 0
     if workers <= 1 and not scheduler:
-        for idx in chunks:
-            store(idx, render_lines(ctx, idx))
-            done += 1
+        for done, idx in enumerate(chunks, 1):
+            _store_lines(files, idx, render_lines(ctx, idx))
             log(f"render: {done}/{len(chunks)} chunks")
         t_render = time.perf_counter() - t0
-        for lo, hi in blocks:
-            store_counts(lo, counts_lines(ctx, rad, lo, hi))
+        rad = files["radiance"]
+        saturated = [i for lo, hi in blocks for i in _store_counts(files, lo, counts_lines(ctx, rad, lo, hi))]
     else:
-        from dask.distributed import as_completed
-
-        # The counts of a block go to the workers as soon as the radiance they read (the block and the PSF's
-        # halo) is in, so the electronics run while the rest still renders instead of serially after it.
-        missing = scene_lines(ctx).copy()  # radiance still to come (dark lines beyond the PSF's reach need none)
-        pending = list(blocks)
         client, cluster = _client(workers, scheduler)
         try:
-            shipped = client.scatter(ctx, broadcast=True)
-            futures = {client.submit(render_lines, shipped, idx, pure=False): ("radiance", idx) for idx in chunks}
-            queue = as_completed(futures)
-
-            def submit_ready():
-                for lo, hi in [b for b in pending if not missing[slice(*counts_window(ctx, *b))].any()]:
-                    pending.remove((lo, hi))
-                    w0, w1 = counts_window(ctx, lo, hi)
-                    block = client.scatter(np.array(rad[w0:w1]))  # as data, not inside the task graph
-                    f = client.submit(counts_lines, shipped, block, lo, hi, w0, pure=False, priority=1)
-                    futures[f] = ("counts", lo)
-                    queue.add(f)
-
-            submit_ready()
-            t_render = 0.0 if not chunks else None
-            for fut in queue:
-                kind, key = futures.pop(fut)
-                if kind == "counts":
-                    store_counts(key, fut.result())
-                    continue
-                store(key, fut.result())
-                missing[key] = False
-                done += 1
-                log(f"render: {done}/{len(chunks)} chunks")
-                if done == len(chunks):
-                    t_render = time.perf_counter() - t0
-                submit_ready()
+            t_render, saturated = _distributed(client, ctx, out, chunks, blocks, files, scheduler is None, log)
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
-        if pending:
-            raise RuntimeError(f"render: counts of lines {pending[0]} never became ready")
-    saturated_lines.sort()
-    for a in (rad, raw, *truth.values()):
+    for a in files.values():
         _flush(a)
     return {"render_s": t_render, "counts_s": time.perf_counter() - t0 - t_render, "chunks": len(chunks),
-            "saturated_lines": saturated_lines}
+            "saturated_lines": sorted(saturated)}
 
 
 def run(record: Path, *, workers: int | None = None, scheduler: str | None = None, chunk_lines: int | None = None,

@@ -72,7 +72,11 @@ class SkyBake:
 
     directory: str | None = None
     rays: int = field(default=32, metadata={"min": 1, "max": 255, "units": "background rays per texel"})
-    texel_px: float = field(default=1.5, metadata={"min": 0.05, "max": 64.0,
+    #: The texel's edge: the power-of-two level at or below this many pixel footprints at the hit's range (the
+    #: face cut into triangles of that edge). At 3 the MicroScene panorama casts 1.45 M texels (3.37 M at 1.5):
+    #: the first hour's background rays fall 2.3 x, for per-pixel sampling noise 1.37 x the uncached twin's
+    #: (1.07 x at 1.5; band 40, 48 lines, two bakes against two seeds; the means agree within 6e-4).
+    texel_px: float = field(default=3.0, metadata={"min": 0.05, "max": 64.0,
                                                    "units": "texel edge in pixel footprints at the hit's range"})
     seed: int = 0  #: the bake's own draws (the site's, not the hour's)
 
