@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 
 from sim.instrument import Instrument
@@ -253,12 +254,43 @@ def to_counts(radiance: np.ndarray, gain, bias, bit_depth: int,
     gain = _per_band(gain, radiance.ndim, "gain", bands)
     if np.any(gain <= 0):
         raise ValueError("gain: every band's gain must be positive")
-    x = radiance / gain + _per_band(bias, radiance.ndim, "bias", bands)
+    bias = _per_band(bias, radiance.ndim, "bias", bands)
+    if radiance.ndim == 3 and gain.ndim == 1 and (noise is None or np.shape(noise) == radiance.shape):
+        # A cube in one pass (no seven cube-sized temporaries), the same operations in the same order.
+        lines = radiance.shape[0]
+        counts, saturated = np.empty(radiance.shape, np.uint16), np.empty(radiance.shape, bool)
+        _counts_kernel(np.asarray(radiance, np.float64), np.ascontiguousarray(gain, np.float64),
+                       np.ascontiguousarray(np.broadcast_to(bias.reshape(-1, bands), (lines, bands)), np.float64),
+                       None if noise is None else np.asarray(noise, np.float64), float(full_scale), counts, saturated)
+        return counts, saturated
+    x = radiance / gain + bias
     if noise is not None:
         x = x + noise
     q = np.rint(x)
     saturated = ~((q >= 0) & (q <= full_scale))  # NaN radiance is out of range too
     return np.clip(np.nan_to_num(q, nan=full_scale), 0, full_scale).astype(np.uint16), saturated
+
+
+@njit(cache=True)
+def _counts_kernel(radiance, gain, bias, noise, full_scale, counts, saturated):
+    """``to_counts`` of a cube ``(lines, samples, bands)``: bias ``(lines, bands)``, noise None or the cube's
+    shape; round half to even, out-of-range (NaN included) flagged and held at the ADC's limits."""
+    n_lines, n_samples, n_bands = radiance.shape
+    for i in range(n_lines):
+        for j in range(n_samples):
+            for b in range(n_bands):
+                x = radiance[i, j, b] / gain[b] + bias[i, b]
+                if noise is not None:
+                    x = x + noise[i, j, b]
+                q = np.rint(x)
+                inside = q >= 0.0 and q <= full_scale
+                saturated[i, j, b] = not inside
+                if inside:
+                    counts[i, j, b] = np.uint16(q)
+                elif q > full_scale or q != q:  # above the range, +inf or NaN: full scale
+                    counts[i, j, b] = np.uint16(full_scale)
+                else:
+                    counts[i, j, b] = 0
 
 
 def dark_lines(n_lines: int, samples: int, bias, bit_depth: int,

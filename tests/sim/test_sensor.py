@@ -161,6 +161,23 @@ def test_to_counts_takes_a_bias_per_line():
     np.testing.assert_array_equal(counts[:, 0, :], [[10, 20], [30, 40]])
 
 
+def test_a_cube_is_quantised_as_the_array_formula_writes_it_bit_for_bit():
+    # The cube kernel against to_counts' array path (taken for 2-D input), every line on its own: halves that
+    # round to even, values beyond either end of the ADC, NaN and both infinities.
+    rng = np.random.default_rng(7)
+    radiance = rng.uniform(-200.0, 5000.0, (4, 50, 6)).astype(np.float32)
+    radiance[0, :4, 0] = [np.nan, np.inf, -np.inf, 1e30]
+    radiance[1, :3, 1] = [2.5, 3.5, -0.5]
+    gain, bias = np.array([1.0, 1.0, 0.7, 1.3, 2.0, 0.9]), rng.uniform(90, 110, (4, 6))
+    noise = rng.normal(0, 3, radiance.shape)
+    for nz in (None, noise):
+        counts, saturated = to_counts(radiance, gain, bias, 12, nz)
+        for i in range(4):
+            c, s = to_counts(radiance[i], gain, bias[i], 12, None if nz is None else nz[i])
+            assert counts[i].tobytes() == c.tobytes() and saturated[i].tobytes() == s.tobytes()
+    assert counts[0, 0, 0] == 4095 and counts[0, 1, 0] == 4095 and counts[0, 2, 0] == 0 and saturated[0, :4, 0].all()
+
+
 # --- geometry ---
 
 def _small(misi, pitch=0.0):
