@@ -201,12 +201,19 @@ def _cie_relative(cos_z, cos_chi, sun_zenith_rad, sky_type):
     return ind * grad / (ind_z * grad_z)
 
 
+@lru_cache(maxsize=1)
+def _legendre_nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights moved to (0, 1), made once: each new sun zenith (every few lines of a
+    scan) needed them, and making them took 80 % of the integral's time."""
+    mu, wmu = np.polynomial.legendre.leggauss(n)
+    return 0.5 * (mu + 1.0), 0.5 * wmu
+
+
 @lru_cache(maxsize=256)
 def _cie_hemisphere_integral(sun_zenith_deg_rounded: float, sky_type: int) -> float:
     """Cosine-weighted hemisphere integral of the relative CIE radiance [sr] (Gauss-Legendre x periodic trapezoid)."""
     zs = np.radians(sun_zenith_deg_rounded)
-    mu, wmu = np.polynomial.legendre.leggauss(96)
-    mu, wmu = 0.5 * (mu + 1.0), 0.5 * wmu  # cos(view zenith) on (0, 1)
+    mu, wmu = _legendre_nodes(96)  # cos(view zenith) on (0, 1)
     phi = (np.arange(256) + 0.5) * (2 * np.pi / 256)
     sin_v = np.sqrt(1.0 - mu**2)
     cos_chi = mu[:, None] * np.cos(zs) + sin_v[:, None] * np.sin(zs) * np.cos(phi)[None, :]

@@ -543,9 +543,15 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
     Ns = hits.shading_normal[h].astype(float)
     to_viewer = -rays.dirs[h]
     a_sun = rays.visibility * np.clip(Ns @ to_sun, 0.0, 1.0)
+    # The specular lobes only where a material has one (man-made ones: a few per cent of the hits); elsewhere
+    # both terms are exactly 0, as the full arrays gave them.
     rho = table.specular_rho[mat]
-    a_spec = a_sun * ward_brdf(Ns, to_sun, to_viewer, rho, table.specular_alpha[mat])
-    r_spec = rho * atmos.sky_radiance_shape(mirror_direction(Ns, to_viewer), to_sun, atm.sky_type)
+    spec = np.flatnonzero(rho > 0)
+    a_spec, r_spec = np.zeros(len(h)), np.zeros(len(h))
+    if len(spec):
+        Nk, vk, rk = Ns[spec], to_viewer[spec], rho[spec]
+        a_spec[spec] = a_sun[spec] * ward_brdf(Nk, to_sun, vk, rk, table.specular_alpha[mat[spec]])
+        r_spec[spec] = rk * atmos.sky_radiance_shape(mirror_direction(Nk, vk), to_sun, atm.sky_type)
     z = hits.texture_z[h, 0].astype(float) if scan.world.library else np.full(len(h), np.nan)
     textured = np.isfinite(z)
     clipped = np.flatnonzero(textured & ((z < scan.z_range[mat, 0]) | (z > scan.z_range[mat, 1])))
