@@ -148,7 +148,7 @@ def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int 
     """
     cube = np.asarray(cube)
     dtype = cube.dtype if np.issubdtype(cube.dtype, np.floating) else np.float64
-    out = cube.astype(np.float64)
+    out = cube.astype(np.float64, copy=False)  # the passes write new arrays: the input is never changed
     for axis, sigma in ((0, sigma_y_px), (1, sigma_x_px)):
         if sigma > 0:
             k = _gauss_1d(sigma, size)
