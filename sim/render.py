@@ -411,10 +411,42 @@ def _background_shares(bg_mat, nm):
     return mats, shares
 
 
+@njit(cache=True, inline="always")
+def _add_pair(keys, coef, n, k, j, x, y):
+    """Add ``(x, y)`` to the coefficients of the pair ``(k, j)`` (appended if new); returns the pair count."""
+    for q in range(n):
+        if keys[q, 0] == k and keys[q, 1] == j:
+            coef[q, 0] += x
+            coef[q, 1] += y
+            return n
+    keys[n, 0], keys[n, 1] = k, j
+    coef[n, 0], coef[n, 1] = x, y
+    return n + 1
+
+
+@njit(cache=True, inline="always")
+def _add_node(nodes, coef, n, k, c0, c1, c2, c3, c4):
+    """Add the five white-reflector and path coefficients of range node ``k``; returns the node count."""
+    q = 0
+    while q < n and nodes[q] != k:
+        q += 1
+    if q == n:
+        nodes[q] = k
+        for c in range(5):
+            coef[q, c] = 0.0
+        n += 1
+    coef[q, 0] += c0
+    coef[q, 1] += c1
+    coef[q, 2] += c2
+    coef[q, 3] += c3
+    coef[q, 4] += c4
+    return n
+
+
 @njit(cache=True)
 def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, node, frac, phase, bg_row,
                 bg_m, bg_c, sun, sky, back, own_sun, own_sky, own_back, e_sun, e_sky, tau, lu, out):
-    """Sum each hit ray's band radiance into its pixel: ``out[pix] += surface + L_u``.
+    """Sum each hit ray's band radiance into its pixel: ``out[pix] += surface + L_u`` (``pix`` non-decreasing).
 
     Per ray i of material m and band b, with the line's band products (``_line_tables``; rows m, and for
     a textured hit the family mean's row plus z times the std's, each through its own band transmission):
@@ -424,59 +456,83 @@ def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, 
     transmissions and W a white one's, interpolated at the ray's range, and L_u the phase-weighted
     path-radiance components. Where ``own[i] >= 0`` the ray's ``own_*`` rows (transmission included)
     replace T S, T D and T K.
+
+    The terms linear in the range interpolation (sun, sky, the white lobes, L_u) are summed over a pixel's
+    rays as scalar weights per (range node, row) and met by the band tables once per pair: a pixel's
+    sub-samples share a material and a few range nodes, so this is a few band passes instead of two per ray
+    and term. The background term (a ratio of interpolated transmissions) stays ray by ray.
     """
     nm = (tau.shape[2] - 1) // 3
     nb = out.shape[1]
     white = 3 * nm
     K0, K1, G, W = np.empty(nb), np.empty(nb), np.empty(nb), np.empty(nb)
-    for i in range(pix.shape[0]):
-        m, zi, o, tex = mat[i], z[i], own[i], textured[i]
-        j0 = nm + m if tex else m   # the row of the curve (or the family mean) ...
-        j1 = 2 * nm + m             # ... and of the family std
-        k, t = node[i], frac[i]
-        s = 1.0 - t
+    n = pix.shape[0]
+    most = 1
+    run = 1
+    for i in range(1, n):
+        run = run + 1 if pix[i] == pix[i - 1] else 1
+        most = max(most, run)
+    pairs, pair_c = np.empty((4 * most, 2), np.int64), np.empty((4 * most, 2))
+    nodes, node_c = np.empty(2 * most, np.int64), np.empty((2 * most, 5))
+    i = 0
+    while i < n:
         p = pix[i]
-        if o < 0:
-            for b in range(nb):
-                K0[b] = 0.0
-                K1[b] = 0.0
-            r = bg_row[i]
-            if bg_m[r, 0] >= 0:
+        n_pairs, n_nodes = 0, 0
+        while i < n and pix[i] == p:
+            m, zi, o, tex = mat[i], z[i], own[i], textured[i]
+            j0 = nm + m if tex else m   # the row of the curve (or the family mean) ...
+            j1 = 2 * nm + m             # ... and of the family std
+            k, t = node[i], frac[i]
+            s = 1.0 - t
+            a, w, f = a_sun[i], w_sky[i], f_bg[i]
+            if o >= 0:
                 for b in range(nb):
-                    W[b] = 1.0 / (s * tau[2, k - 1, white, b] + t * tau[2, k, white, b])
-            for d in range(bg_m.shape[1]):
-                mq = bg_m[r, d]
-                if mq < 0:
-                    break
-                c = bg_c[r, d]
-                # The background light's own spectral shape through the path, to first order.
-                for b in range(nb):
-                    G[b] = c * (s * tau[2, k - 1, mq, b] + t * tau[2, k, mq, b]) * W[b]
-                    K0[b] += back[j0, mq, b] * G[b]
+                    out[p, b] += a * own_sun[o, b] + w * own_sky[o, b] + f * own_back[o, b]
+            else:
+                n_pairs = _add_pair(pairs, pair_c, n_pairs, k - 1, j0, s * a, s * w)
+                n_pairs = _add_pair(pairs, pair_c, n_pairs, k, j0, t * a, t * w)
                 if tex:
+                    n_pairs = _add_pair(pairs, pair_c, n_pairs, k - 1, j1, zi * s * a, zi * s * w)
+                    n_pairs = _add_pair(pairs, pair_c, n_pairs, k, j1, zi * t * a, zi * t * w)
+                r = bg_row[i]
+                if bg_m[r, 0] >= 0 and f != 0.0:
                     for b in range(nb):
-                        K1[b] += back[j1, mq, b] * G[b]
-        a, w, f = a_sun[i], w_sky[i], f_bg[i]
-        if o >= 0:
+                        K0[b] = 0.0
+                        K1[b] = 0.0
+                        W[b] = 1.0 / (s * tau[2, k - 1, white, b] + t * tau[2, k, white, b])
+                    for d in range(bg_m.shape[1]):
+                        mq = bg_m[r, d]
+                        if mq < 0:
+                            break
+                        c = bg_c[r, d]
+                        # The background light's own spectral shape through the path, to first order.
+                        for b in range(nb):
+                            G[b] = c * (s * tau[2, k - 1, mq, b] + t * tau[2, k, mq, b]) * W[b]
+                            K0[b] += back[j0, mq, b] * G[b]
+                        if tex:
+                            for b in range(nb):
+                                K1[b] += back[j1, mq, b] * G[b]
+                    for b in range(nb):
+                        out[p, b] += (s * tau[2, k - 1, j0, b] + t * tau[2, k, j0, b]) * f * K0[b]
+                    if tex:
+                        for b in range(nb):
+                            out[p, b] += zi * (s * tau[2, k - 1, j1, b] + t * tau[2, k, j1, b]) * f * K1[b]
+            ws, wk = a_spec[i], r_spec[i]
+            n_nodes = _add_node(nodes, node_c, n_nodes, k - 1, s * ws, s * wk, s * phase[i, 0], s * phase[i, 1],
+                                s * phase[i, 2])
+            n_nodes = _add_node(nodes, node_c, n_nodes, k, t * ws, t * wk, t * phase[i, 0], t * phase[i, 1],
+                                t * phase[i, 2])
+            i += 1
+        for q in range(n_pairs):
+            k, j, ca, cw = pairs[q, 0], pairs[q, 1], pair_c[q, 0], pair_c[q, 1]
             for b in range(nb):
-                out[p, b] += a * own_sun[o, b] + w * own_sky[o, b] + f * own_back[o, b]
-        else:
+                out[p, b] += ca * tau[0, k, j, b] * sun[j, b] + cw * tau[1, k, j, b] * sky[j, b]
+        for q in range(n_nodes):
+            k = nodes[q]
+            c0, c1, c2, c3, c4 = node_c[q, 0], node_c[q, 1], node_c[q, 2], node_c[q, 3], node_c[q, 4]
             for b in range(nb):
-                out[p, b] += ((s * tau[0, k - 1, j0, b] + t * tau[0, k, j0, b]) * a * sun[j0, b]
-                              + (s * tau[1, k - 1, j0, b] + t * tau[1, k, j0, b]) * w * sky[j0, b]
-                              + (s * tau[2, k - 1, j0, b] + t * tau[2, k, j0, b]) * f * K0[b])
-            if tex:
-                for b in range(nb):
-                    out[p, b] += zi * ((s * tau[0, k - 1, j1, b] + t * tau[0, k, j1, b]) * a * sun[j1, b]
-                                       + (s * tau[1, k - 1, j1, b] + t * tau[1, k, j1, b]) * w * sky[j1, b]
-                                       + (s * tau[2, k - 1, j1, b] + t * tau[2, k, j1, b]) * f * K1[b])
-        ws, wk = a_spec[i], r_spec[i]
-        for b in range(nb):
-            out[p, b] += ((s * tau[0, k - 1, white, b] + t * tau[0, k, white, b]) * ws * e_sun[b]
-                          + (s * tau[1, k - 1, white, b] + t * tau[1, k, white, b]) * wk * e_sky[b]
-                          + phase[i, 0] * (s * lu[k - 1, 0, b] + t * lu[k, 0, b])
-                          + phase[i, 1] * (s * lu[k - 1, 1, b] + t * lu[k, 1, b])
-                          + phase[i, 2] * (s * lu[k - 1, 2, b] + t * lu[k, 2, b]))
+                out[p, b] += (c0 * tau[0, k, white, b] * e_sun[b] + c1 * tau[1, k, white, b] * e_sky[b]
+                              + c2 * lu[k, 0, b] + c3 * lu[k, 1, b] + c4 * lu[k, 2, b])
 
 
 def _line_tables(scan: _Scan, irr: atmos.SolarIrradiance):

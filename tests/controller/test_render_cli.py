@@ -73,6 +73,29 @@ def test_twin_has_the_record_shape_and_the_same_bits_with_one_and_two_workers(tm
         assert spy_envi.open(str(a / "sim" / f"{img}.hdr")).shape[:2] == raw.shape[:2]
 
 
+def test_with_the_sky_cache_the_twin_has_the_same_bits_with_one_and_two_workers_cold_or_warm(tmp_path):
+    # Two sites (a record's cache is its site folder's): each casts its texels cold, one in this process, one
+    # on two local workers that write their lines straight into the twin's files; then the second renders again
+    # from the cache it wrote.
+    a, b = make_record(tmp_path / "site1" / "rec"), tmp_path / "site2" / "rec"
+    shutil.copytree(a, b)
+
+    def twin(rec):
+        return {k: np.asarray(spy_envi.open(str(rec / "sim" / f"{k}.hdr")).load()).tobytes()
+                for k in ("raw", "radiance", "sky_view", "material")}
+
+    assert render(a, "--workers", "1", "--sky-cache").returncode == 0
+    r = render(b, "--workers", "2", "--sky-cache")
+    assert r.returncode == 0, r.stderr
+    cold = twin(b)
+    assert twin(a) == cold
+    shards = sorted((tmp_path / "site2" / "cache").rglob("texels-*.npz"))
+    assert shards
+    assert render(b, "--workers", "2", "--sky-cache").returncode == 0
+    assert twin(b) == cold
+    assert sorted((tmp_path / "site2" / "cache").rglob("texels-*.npz")) == shards   # nothing cast again
+
+
 def _break_prf(rec: Path):
     lines = (rec / "profile.prf").read_text().splitlines()
     (rec / "profile.prf").write_text("\n".join(lines[:-1]) + "\n")
