@@ -60,6 +60,19 @@ def test_apply_psf_equals_scipy_2d_convolution_with_the_normalised_kernel():
     np.testing.assert_allclose(apply_psf(cube, 1.3, 0.7, 7), want, rtol=1e-12, atol=1e-14)
 
 
+def test_apply_psf_is_scipys_two_1d_passes_bit_for_bit():
+    # The numba passes against scipy.ndimage.correlate1d (mode "reflect"), the reference they replace: a
+    # panorama-like block and one shorter than the kernel, where the reflection folds more than once.
+    rng = np.random.default_rng(1)
+    for shape, size in (((40, 120, 5), 7), ((3, 2, 4), 7), ((12, 9, 2), 5)):
+        cube = rng.random(shape) * 50
+        want = cube
+        for axis, sigma in ((0, 0.864910), (1, 0.871707)):
+            k = np.exp(-((np.arange(size) - size // 2) ** 2) / (2 * sigma**2)) / (np.sqrt(2 * np.pi) * sigma)
+            want = ndimage.correlate1d(want, k / k.sum(), axis=axis, mode="reflect")
+        assert apply_psf(cube, 0.871707, 0.864910, size).tobytes() == want.tobytes(), shape
+
+
 def test_psf_sigma_x_blurs_along_samples_and_zero_sigma_leaves_an_axis_alone():
     cube = np.zeros((9, 9, 1))
     cube[4, 4, 0] = 1.0
