@@ -12,7 +12,10 @@ cluster, and writes, as ENVI:
 
 Each line depends only on the context and its index, so the result is the same
 bit for bit whatever the number of chunks or workers. Memory is bounded by a
-chunk: the outputs are memory-mapped files. Everything is written into
+chunk: the outputs are memory-mapped files, which local workers write
+themselves (a chunk's radiance does not travel back through the scheduler,
+nor a block of it out again for its counts); with ``--scheduler`` the results
+come back to this process, which writes them. Everything is written into
 ``sim/.partial`` first and moved into place at the end, so a failed render
 leaves no half twin.
 """
