@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from spectral import envi as spy_envi
 
+from controller import envi
 from controller.collection_config import CollectionConfig
 from controller.config import config_path, load
 from controller.records import RecordWriter
@@ -80,8 +81,8 @@ def test_with_the_sky_cache_the_twin_has_the_same_bits_with_one_and_two_workers_
     a, b = make_record(tmp_path / "site1" / "rec"), tmp_path / "site2" / "rec"
     shutil.copytree(a, b)
 
-    def twin(rec):
-        return {k: np.asarray(spy_envi.open(str(rec / "sim" / f"{k}.hdr")).load()).tobytes()
+    def twin(rec):  # sky_view is NaN where nothing was hit: read as stored, bits and all
+        return {k: np.asarray(envi.open_cube(rec / "sim" / f"{k}.hdr")).tobytes()
                 for k in ("raw", "radiance", "sky_view", "material")}
 
     assert render(a, "--workers", "1", "--sky-cache").returncode == 0
