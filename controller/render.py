@@ -195,9 +195,9 @@ def _flush(a) -> None:
         a.flush()
 
 
-def _outputs(out: Path) -> dict[str, np.ndarray]:
-    """The twin's files in ``out`` (made by ``render_to``), memory-mapped for writing: radiance, raw, truth."""
-    return {k: envi.open_cube(out / f"{k}.hdr", mode="r+") for k in ("radiance", "raw", *TRUTH_IMAGES)}
+def _outputs(out: Path, names=("radiance", *TRUTH_IMAGES)) -> dict[str, np.ndarray]:
+    """The twin's files ``names`` in ``out`` (made by ``render_to``), memory-mapped for writing."""
+    return {k: envi.open_cube(out / f"{k}.hdr", mode="r+") for k in names}
 
 
 def _store_lines(files: dict[str, np.ndarray], idx, part: dict[str, np.ndarray]) -> None:
@@ -222,7 +222,7 @@ def render_into(ctx: RenderContext, idx: list[int], out: str) -> None:
 def counts_into(ctx: RenderContext, out: str, lo: int, hi: int) -> list[int]:
     """A local worker's task: the counts of lines ``[lo, hi)`` from the radiance in ``out``, written there; the
     saturated lines."""
-    files = _outputs(Path(out))
+    files = _outputs(Path(out), ("radiance", "raw"))
     return _store_counts(files, lo, counts_lines(ctx, files["radiance"], lo, hi))
 
 
