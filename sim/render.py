@@ -38,7 +38,7 @@ path's own ``transmission``/``radiance``, then band integration):
   curve reflects, B[tau2 e r] / B[e r] (e the sun's, the sky's or the global
   irradiance), tabulated once per scan at the middle line's irradiance. The
   background light's reflector is folded in to first order
-  (T(e r s) ~ T(e r) T(e s) / T(e)).
+  (T(e r s) ~ T(e r) T(e s) / T(e), the ratio T(e s) / T(e) tabulated per node).
 * The tables are on ``RANGE_NODES_M`` (481 log-spaced nodes, ratio 1.024) and
   interpolated linearly in range; ranges beyond 50 km take the last node.
   Path radiance is exact at the nodes (``AtmosphericPath.radiance_components``).
@@ -230,6 +230,7 @@ class _Scan:
     path_tau: np.ndarray    # (3, K, 3m + 1, B) band transmission (sun, sky, background light) of the basis
                             # rows and (last row) of a white reflector
     path_radiance: np.ndarray  # (K, 3, B) band path-radiance components (``AtmosphericPath.radiance_components``)
+    background_ratio: np.ndarray  # (K, m, B) the background light's transmission over a white one's, per material
     texels: Any = None      # (sim.sky_cache.TexelGeometry, TexelStore) with a sky bake, else None
     nodes: dict = field(default_factory=dict, compare=False)  # this process's node lights (``_node_light``)
 
@@ -271,6 +272,15 @@ def _path_tables(path: atmos.AtmosphericPath, irr: atmos.SolarIrradiance, reflec
     return np.stack(out), path.radiance_components(RANGE_NODES_M) @ m.T
 
 
+def _background_ratio(tau: np.ndarray, nm: int) -> np.ndarray:
+    """``(K, m, B)``: the band transmission of the global light each material reflects over a white reflector's
+    (``tau[2]``'s rows 0..m-1 over its last), 0 where the white one's is 0: the background light's own spectral
+    shape through the path, to first order (``_accumulate``)."""
+    white = tau[2, :, -1:, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(white > 0, tau[2, :, :nm, :] / white, 0.0)
+
+
 def _scan(ctx: RenderContext) -> _Scan:
     world = _cached("world", ctx.world, ctx.world.build)
 
@@ -299,7 +309,8 @@ def _scan(ctx: RenderContext) -> _Scan:
         path = atmos.AtmosphericPath.build(atm, irr, to_sun[mid])
         basis, z_range = _reflectance_basis(world)
         tau, lu = _path_tables(path, irr, basis, m)
-        return _Scan(world, m, path, doy, zen, to_sun, basis, z_range, tau, lu,
+        ratio = _background_ratio(tau, len(world.materials.names))
+        return _Scan(world, m, path, doy, zen, to_sun, basis, z_range, tau, lu, ratio,
                      None if ctx.sky_bake is None else _texel_store(world, ctx))
 
     return _cached("scan", ctx, make)
@@ -426,7 +437,7 @@ def _slot(keys, coef, n, key):
 
 @njit(cache=True)
 def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, node, frac, phase, bg_row,
-                bg_m, bg_c, sun, sky, back, own_sun, own_sky, own_back, e_sun, e_sky, tau, lu, out):
+                bg_m, bg_c, sun, sky, back, own_sun, own_sky, own_back, e_sun, e_sky, tau, bg_ratio, lu, out):
     """Sum each hit ray's band radiance into its pixel: ``out[pix] += surface + L_u`` (``pix`` non-decreasing).
 
     Per ray i of material m and band b, with the line's band products (``_line_tables``; rows m, and for
@@ -441,13 +452,16 @@ def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, 
     The terms linear in the range interpolation (sun, sky, the white lobes, L_u) are summed over a pixel's
     rays as scalar weights per (range node, row) and met by the band tables once per pair: a pixel's
     sub-samples share a material and a few range nodes, so this is a few band passes instead of two per ray
-    and term. The background term (a ratio of interpolated transmissions) stays ray by ray.
+    and term. The background term, the reflector's transmission times the background light's over a white
+    one's (``bg_ratio``), each interpolated in range, is quadratic in the interpolation weights: its weights
+    s^2, st, t^2 are summed per (texel row, range node, row), and with a sky cache a pixel's sub-samples
+    mostly share their texel's row (1.3 ms a MicroScene line against 2.1 ray by ray, measured).
     """
     rows = tau.shape[2]
     nm, nb = (rows - 1) // 3, out.shape[1]
     white = 3 * nm
-    K0, K1, G, W = np.empty(nb), np.empty(nb), np.empty(nb), np.empty(nb)
-    n = pix.shape[0]
+    n, n_k = pix.shape[0], tau.shape[1]
+    A0, A1 = np.empty(nb), np.empty(nb)
     most, run = 1, 1
     for i in range(1, n):
         run = run + 1 if pix[i] == pix[i - 1] else 1
@@ -455,10 +469,11 @@ def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, 
     # Per pixel: (node * rows + row) -> sun and sky weights; node -> white sun, white sky and 3 path weights.
     pairs, pair_c = np.empty(4 * most, np.int64), np.empty((4 * most, 2))
     nodes, node_c = np.empty(2 * most, np.int64), np.empty((2 * most, 5))
+    bgs, bg_w = np.empty(2 * most, np.int64), np.empty((2 * most, 3))
     i = 0
     while i < n:
         p = pix[i]
-        n_pairs, n_nodes = 0, 0
+        n_pairs, n_nodes, n_bgs = 0, 0, 0
         while i < n and pix[i] == p:
             m, zi, o, tex = mat[i], z[i], own[i], textured[i]
             j0 = nm + m if tex else m   # the row of the curve (or the family mean) ...
@@ -484,31 +499,20 @@ def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, 
                     q, n_pairs = _slot(pairs, pair_c, n_pairs, k * rows + j1)
                     pair_c[q, 0] += zi * t * a
                     pair_c[q, 1] += zi * t * w
-                # The background term, ray by ray; written here, not in a helper: inlined, one ran this
-                # kernel 18 % slower (measured).
+                # The background term: weights per (texel row, range node, reflectance row), met once per
+                # group below (a pixel's sub-samples mostly share their texel's row and a node).
                 r = bg_row[i]
                 if bg_m[r, 0] >= 0 and f != 0.0:
-                    for b in range(nb):
-                        K0[b] = 0.0
-                        K1[b] = 0.0
-                        W[b] = 1.0 / (s * tau[2, k - 1, white, b] + t * tau[2, k, white, b])
-                    for d in range(bg_m.shape[1]):
-                        mq = bg_m[r, d]
-                        if mq < 0:
-                            break
-                        c = bg_c[r, d]
-                        # The background light's own spectral shape through the path, to first order.
-                        for b in range(nb):
-                            G[b] = c * (s * tau[2, k - 1, mq, b] + t * tau[2, k, mq, b]) * W[b]
-                            K0[b] += back[j0, mq, b] * G[b]
-                        if tex:
-                            for b in range(nb):
-                                K1[b] += back[j1, mq, b] * G[b]
-                    for b in range(nb):
-                        out[p, b] += (s * tau[2, k - 1, j0, b] + t * tau[2, k, j0, b]) * f * K0[b]
+                    base_key = (r * n_k + k) * rows
+                    q, n_bgs = _slot(bgs, bg_w, n_bgs, base_key + j0)
+                    bg_w[q, 0] += f * s * s
+                    bg_w[q, 1] += f * s * t
+                    bg_w[q, 2] += f * t * t
                     if tex:
-                        for b in range(nb):
-                            out[p, b] += zi * (s * tau[2, k - 1, j1, b] + t * tau[2, k, j1, b]) * f * K1[b]
+                        q, n_bgs = _slot(bgs, bg_w, n_bgs, base_key + j1)
+                        bg_w[q, 0] += zi * f * s * s
+                        bg_w[q, 1] += zi * f * s * t
+                        bg_w[q, 2] += zi * f * t * t
             ws, wk = a_spec[i], r_spec[i]
             q, n_nodes = _slot(nodes, node_c, n_nodes, k - 1)
             node_c[q, 0] += s * ws
@@ -521,6 +525,21 @@ def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, 
             for c in range(3):
                 node_c[q, 2 + c] += t * phase[i, c]
             i += 1
+        for q in range(n_bgs):
+            j, k, r = bgs[q] % rows, (bgs[q] // rows) % n_k, bgs[q] // (rows * n_k)
+            # (s ta + t tb)(s qa + t qb) summed: qa (w00 ta + w01 tb) + qb (w01 ta + w11 tb).
+            w00, w01, w11 = bg_w[q, 0], bg_w[q, 1], bg_w[q, 2]
+            for b in range(nb):
+                ta, tb = tau[2, k - 1, j, b], tau[2, k, j, b]
+                A0[b] = w00 * ta + w01 * tb
+                A1[b] = w01 * ta + w11 * tb
+            for d in range(bg_m.shape[1]):
+                mq = bg_m[r, d]
+                if mq < 0:
+                    break
+                c = bg_c[r, d]
+                for b in range(nb):
+                    out[p, b] += c * back[j, mq, b] * (A0[b] * bg_ratio[k - 1, mq, b] + A1[b] * bg_ratio[k, mq, b])
         for q in range(n_pairs):
             k, j, ca, cw = pairs[q] // rows, pairs[q] % rows, pair_c[q, 0], pair_c[q, 1]
             for b in range(nb):
@@ -620,7 +639,7 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
     _accumulate(h // k2, mat, textured, np.where(textured, z, 0.0), own, a_sun, rays.sky_weight,
                 1.0 - rays.sky_view, a_spec, r_spec, node, frac, scan.path.phase_weights(rays.dirs[h]),
                 rays.bg_row, bg_m, bg_c, sun, sky, back, o_sun, o_sky, o_back, e_sun, e_sky, scan.path_tau,
-                scan.path_radiance, out)
+                scan.background_ratio, scan.path_radiance, out)
     return out / k2
 
 
