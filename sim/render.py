@@ -340,7 +340,7 @@ class _LineRays:
     sky_weight: np.ndarray  # (nh,) anisotropic sky weight
     background: np.ndarray  # (nr, k) material each background ray of row bg_row[i] hit, -1 sky
     bg_row: np.ndarray      # (nh,) each hit's row of ``background`` (its own, or its texel's)
-    irradiance: atmos.SolarIrradiance
+    light: tuple            # the line's irradiance and line tables (``_line_light``)
 
 
 def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
@@ -354,19 +354,19 @@ def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
     hits = tracer.trace(np.broadcast_to(origin, dirs.shape), dirs)
     h = np.flatnonzero(hits.hit)
     k = ctx.sky_rays
-    irr = _line_light(scan, ctx, line)[0]
+    light = _line_light(scan, ctx, line)
     if not len(h):
         return _LineRays(dirs, hits, h, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, k), np.int32),
-                         np.zeros(0, np.int64), irr)
+                         np.zeros(0, np.int64), light)
     P, Ng = hits.point[h], hits.normal[h].astype(float)
     vis = tracer.sun_visibility(P, Ng, to_sun)
     if ctx.sky_bake is not None:
         F, weight, bg_tex, row = _baked_background(scan, ctx, hits, h, dirs, to_sun)
-        return _LineRays(dirs, hits, h, vis, F, weight, bg_tex, row, irr)
+        return _LineRays(dirs, hits, h, vis, F, weight, bg_tex, row, light)
     bg_dirs, bg_mat = tracer.background_materials(P, Ng, k, line_rng(ctx.seed, STREAM_SKY, line))
     sky = bg_mat < 0
     weight = atmos.sky_view_weight(bg_dirs, sky, to_sun, atm.sky_type)
-    return _LineRays(dirs, hits, h, vis, sky.mean(axis=1), weight, bg_mat, np.arange(len(h)), irr)
+    return _LineRays(dirs, hits, h, vis, sky.mean(axis=1), weight, bg_mat, np.arange(len(h)), light)
 
 
 def _texel_store(world: BuiltWorld, ctx: RenderContext):
@@ -592,17 +592,27 @@ def _line_light(scan: _Scan, ctx: RenderContext, line: int):
                                 (1 - w) * ia.E_diffuse + w * ib.E_diffuse,
                                 (1 - w) * ia.apparent_zenith_deg + w * ib.apparent_zenith_deg,
                                 (1 - w) * ia.dni_wm2 + w * ib.dni_wm2, (1 - w) * ia.dhi_wm2 + w * ib.dhi_wm2)
-    return irr, tuple((1 - w) * x + w * y for x, y in zip(ta, tb))
+    return irr, tuple(_lerp(x, y, w) for x, y in zip(ta, tb))
+
+
+@njit(cache=True)
+def _lerp(x, y, w):
+    """``(1 - w) * x + w * y`` in one pass (numpy's three, in the same order: the same bits)."""
+    a, fx, fy = 1 - w, x.ravel(), y.ravel()
+    out = np.empty(fx.size)
+    for i in range(fx.size):
+        out[i] = a * fx[i] + w * fy[i]
+    return out.reshape(x.shape)
 
 
 def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.ndarray:
     """Band radiance ``(samples, B)`` at the aperture of a line's pixels (the mean of their sub-samples)."""
-    table, atm, irr = scan.world.materials, ctx.atmosphere, rays.irradiance
+    table, atm = scan.world.materials, ctx.atmosphere
+    irr, (sun, sky, back, e_sun, e_sky) = rays.light
     to_sun = scan.to_sun[line]
     samples, nb = ctx.instrument.pixels_per_line, scan.bands.shape[0]
     k2 = ctx.oversampling ** 2
     hits, h = rays.hits, rays.h
-    sun, sky, back, e_sun, e_sky = _line_light(scan, ctx, line)[1]
     out = np.zeros((samples, nb))
     miss = np.flatnonzero(~hits.hit)
     shape = atmos.sky_radiance_shape(rays.dirs[miss], to_sun, atm.sky_type)
