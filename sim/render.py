@@ -361,7 +361,7 @@ def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
     P, Ng = hits.point[h], hits.normal[h].astype(float)
     vis = tracer.sun_visibility(P, Ng, to_sun)
     if ctx.sky_bake is not None:
-        F, weight, bg_tex, row = _baked_background(scan, ctx, hits, h, dirs, to_sun)
+        F, weight, bg_tex, row = _baked_background(scan, ctx, hits, h, dirs, line)
         return _LineRays(dirs, hits, h, vis, F, weight, bg_tex, row, light)
     bg_dirs, bg_mat = tracer.background_materials(P, Ng, k, line_rng(ctx.seed, STREAM_SKY, line))
     sky = bg_mat < 0
@@ -385,15 +385,21 @@ def _texel_store(world: BuiltWorld, ctx: RenderContext):
     return geo, TexelStore(key, bake.rays, bake.directory)
 
 
-def _baked_background(scan: _Scan, ctx: RenderContext, hits, h, dirs, to_sun):
-    """F and the sky weight for the line's sun of each hit, the background materials ``(texels, rays)`` of the
-    texels the hits fall in (cast now if the store lacks them) and each hit's texel row."""
+def _baked_background(scan: _Scan, ctx: RenderContext, hits, h, dirs, line: int):
+    """F and the sky weight of each hit, the background materials ``(texels, rays)`` of the texels the hits
+    fall in (cast now if the store lacks them) and each hit's texel row.
+
+    The sky weight is the texel's for the sun of the line's light node (``LIGHT_NODE_LINES``; the sun moves
+    ~0.007 deg between nodes), so the lines of a node share it: a texel meets ~2 lines, and its weight is
+    computed once per node and process (``TexelStore.node_weights``), the same bits whoever computes it."""
     geo, store = scan.texels
     tracer = scan.world.tracer
-    uniq, inv, mat = geo.texels_of(store, hits.face[h], hits.point[h], dirs[h], hits.t[h],
-                                   lambda new: tracer.first_materials(*geo.rays(new)))
-    weight = geo.sky_weights(uniq, mat, to_sun, ctx.atmosphere.sky_type)
-    return (mat < 0).mean(axis=1)[inv], weight[inv], mat, inv
+    tex = geo.texels_of(store, hits.face[h], hits.point[h], dirs[h], hits.t[h],
+                        lambda new: tracer.first_materials(*geo.rays(new)))
+    node = (line // LIGHT_NODE_LINES) * LIGHT_NODE_LINES
+    weight = store.node_weights(node, tex.refs, lambda sel: geo.sky_weights(tex.ids[sel], tex.materials[sel],
+                                                                           scan.to_sun[node], ctx.atmosphere.sky_type))
+    return (tex.materials < 0).mean(axis=1)[tex.row], weight[tex.row], tex.materials, tex.row
 
 
 @njit(cache=True)

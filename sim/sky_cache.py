@@ -16,7 +16,9 @@ bits: a render is bit-identical whatever the workers, cached or cold.
 
 Each hour recomputes, per texel, the sky weight for its own sun from the
 same directions (regenerated from the hash, not stored), and traces the
-primary and shadow rays as before.
+primary and shadow rays as before. The sun is the one of the line's light
+node (``sim.render.LIGHT_NODE_LINES``), so a worker computes a texel's weight
+once for all the node's lines that meet it (``TexelStore.node_weights``).
 
 On disk (``SkyBake.directory``): ``sky-<key>/texels-<digest>.npz`` shards,
 each written atomically (temporary file + rename) by the render that cast
@@ -389,6 +391,16 @@ def _face_frames(V, F, fn, edge):
                       np.sqrt(ex * ex + ey * ey + ez * ez))
 
 
+@dataclass(frozen=True)
+class HitTexels:
+    """The texels a batch of hits falls in (``TexelGeometry.texels_of``)."""
+
+    ids: np.ndarray        # (u,) sorted unique texel ids
+    row: np.ndarray        # (n,) each hit's row of ``ids``
+    materials: np.ndarray  # (u, rays) int8: what each texel's rays met (-1 sky)
+    refs: np.ndarray       # (u,) where the store keeps each (``TexelStore.tables``: >= 0 a loaded row, else new)
+
+
 class TexelGeometry:
     """The scene's faces as texels: ids of hits, and the rays each texel casts."""
 
@@ -413,7 +425,7 @@ class TexelGeometry:
         return out
 
     def texels_of(self, store: "TexelStore", face, points, directions, range_m, cast):
-        """Sorted unique texels of the hits, each hit's row among them, and their materials ``(u, rays)``.
+        """The hits' texels (``HitTexels``).
 
         A texel whose centroid sees almost no sky (F < ``REFINE_SKY_VIEW``) may hold it only because its
         centroid lies under or inside something its hits are beside (the ground under a tarp's or a box's
@@ -436,7 +448,7 @@ class TexelGeometry:
                 new = np.unique(tex[todo])
                 store.add(new, cast(new))
         uniq, first, inv = np.unique(tex, return_index=True, return_inverse=True)
-        return uniq, inv.astype(np.int64), store.rows_of(ref[first])
+        return HitTexels(uniq, inv.astype(np.int64), store.rows_of(ref[first]), ref[first])
 
     def rays(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """Origins and unit directions (float32, texel-major, ``rays`` per texel) of the texels' rays."""
@@ -503,6 +515,9 @@ class TexelStore:
         self.loaded_files = 0
         if self.folder is not None and self.folder.is_dir():
             self._load()
+        # Per loaded row: its last sky weight and the light node it was for (``node_weights``).
+        self._weight = np.zeros(len(self.mat))
+        self._weight_node = np.full(len(self.mat), -1, np.int64)
 
     def _read(self, path: Path):
         """A shard's ``(ids, mat)``, or None if it is gone or unreadable (then removed, to be cast again)."""
@@ -551,6 +566,22 @@ class TexelStore:
         old = ref >= 0
         out[old] = self.mat[ref[old]]
         out[~old] = self._buf[-2 - ref[~old]]
+        return out
+
+    def node_weights(self, node: int, refs: np.ndarray, compute) -> np.ndarray:
+        """Sky weights of the texels ``refs`` at the sun of light node ``node``: a loaded row's is kept for the
+        node's next lines, the others come from ``compute(selection)`` (a boolean mask of ``refs``)."""
+        out = np.empty(len(refs))
+        old = refs >= 0
+        known = np.zeros(len(refs), bool)
+        known[old] = self._weight_node[refs[old]] == node
+        out[known] = self._weight[refs[known]]
+        todo = ~known
+        if todo.any():
+            out[todo] = compute(todo)
+            keep = todo & old
+            self._weight[refs[keep]] = out[keep]
+            self._weight_node[refs[keep]] = node
         return out
 
     def add(self, ids: np.ndarray, mat) -> None:

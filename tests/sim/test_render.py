@@ -258,7 +258,7 @@ def _spectral_line(scan, ctx, line, rays):
     from sim.materials import family_curve
     from sim.radiometry import mirror_direction, radiance
 
-    table, atm, irr, hits, h = scan.world.materials, ctx.atmosphere, rays.irradiance, rays.hits, rays.h
+    table, atm, irr, hits, h = scan.world.materials, ctx.atmosphere, rays.light[0], rays.hits, rays.h
     to_sun = scan.to_sun[line]
     n = len(rays.dirs)
     L = np.zeros((n, table.wavelength_nm.size))
