@@ -447,8 +447,14 @@ class TexelGeometry:
             if len(todo):
                 new = np.unique(tex[todo])
                 store.add(new, cast(new))
-        uniq, first, inv = np.unique(tex, return_index=True, return_inverse=True)
-        return HitTexels(uniq, inv.astype(np.int64), store.rows_of(ref[first]), ref[first])
+        # Neighbouring hits mostly share a texel: the unique ones of the runs' heads (~10x fewer to sort).
+        head = np.ones(n, bool)
+        head[1:] = tex[1:] != tex[:-1]
+        heads = np.flatnonzero(head)
+        uniq, first, inv = np.unique(tex[heads], return_index=True, return_inverse=True)
+        run = np.cumsum(head) - 1  # each hit's run
+        ref_u = ref[heads[first]]
+        return HitTexels(uniq, inv.astype(np.int64)[run], store.rows_of(ref_u), ref_u)
 
     def rays(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """Origins and unit directions (float32, texel-major, ``rays`` per texel) of the texels' rays."""
