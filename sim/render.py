@@ -69,7 +69,7 @@ from sim.materials import MATERIALS, Material, MaterialTable, family_curve, mate
 from sim.pose import Mount, Pose
 from sim.radiometry import MODEL_WAVELENGTH_NM, band_matrix, mirror_direction, tabulated_response, ward_brdf
 from sim.sensor import (STREAM_SKY, STREAM_SUBPIXEL, SensorEffects, apply_psf, dark_lines, line_noise, line_rng,
-                        pixel_directions, to_counts)
+                        pixel_directions, pose_rotations, to_counts)
 from sim.site import Site
 from sim.sky_cache import SkyBake, TexelGeometry, TexelStore, scene_key
 from sim.sun import solar_position_at_site, sun_direction_scene
@@ -225,6 +225,7 @@ class _Scan:
     dayofyear: int
     zenith_deg: np.ndarray  # (lines,) apparent sun zenith at each line's time
     to_sun: np.ndarray      # (lines, 3) unit vector to the sun, scene frame
+    rotations: np.ndarray   # (lines, 3, 3) each pose's body-to-scene rotation (``sim.pose.rotation_matrix``)
     basis: np.ndarray       # (3m, W) reflectance rows: each material's curve, its family mean, its family std
     z_range: np.ndarray     # (m, 2) texture z-scores between which the family curve is not clipped
     path_tau: np.ndarray    # (3, K, 3m + 1, B) band transmission (sun, sky, background light) of the basis
@@ -310,7 +311,7 @@ def _scan(ctx: RenderContext) -> _Scan:
         basis, z_range = _reflectance_basis(world)
         tau, lu = _path_tables(path, irr, basis, m)
         ratio = _background_ratio(tau, len(world.materials.names))
-        return _Scan(world, m, path, doy, zen, to_sun, basis, z_range, tau, lu, ratio,
+        return _Scan(world, m, path, doy, zen, to_sun, pose_rotations(ctx.poses), basis, z_range, tau, lu, ratio,
                      None if ctx.sky_bake is None else _texel_store(world, ctx))
 
     return _cached("scan", ctx, make)
@@ -348,7 +349,8 @@ def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
     tracer, atm = scan.world.tracer, ctx.atmosphere
     pose = ctx.poses[line]
     rng = [line_rng(ctx.seed, STREAM_SUBPIXEL, line)] if ctx.effects.jitter else None
-    dirs = pixel_directions(ctx.instrument, [pose], ctx.oversampling, rng=rng).reshape(-1, 3)
+    dirs = pixel_directions(ctx.instrument, [pose], ctx.oversampling, rng=rng,
+                            rotations=scan.rotations[line:line + 1]).reshape(-1, 3)
     origin = np.array([pose.x_m, pose.y_m, pose.z_m], float)
     to_sun = scan.to_sun[line]
     hits = tracer.trace(np.broadcast_to(origin, dirs.shape), dirs)

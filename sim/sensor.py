@@ -67,6 +67,12 @@ def _pose_angles(poses) -> np.ndarray:
     return np.array([[p.roll_deg, p.pitch_deg, p.yaw_deg] for p in poses], float).reshape(-1, 3)
 
 
+def pose_rotations(poses) -> np.ndarray:
+    """Body-to-scene rotations ``(lines, 3, 3)`` of a Pose or a sequence of them (``sim.pose.rotation_matrix``)."""
+    angles = _pose_angles(poses)
+    return rotation_matrix(angles[:, 0], angles[:, 1], angles[:, 2])
+
+
 def subpixel_offsets(oversampling: int, rng: np.random.Generator | None = None) -> np.ndarray:
     """Stratified sub-sample positions ``(N*N, 2)`` in [0, 1)^2 of one pixel: (along scan, across scan).
 
@@ -83,7 +89,8 @@ def subpixel_offsets(oversampling: int, rng: np.random.Generator | None = None) 
 
 
 def pixel_directions(instrument: Instrument, poses, oversampling: int | None = None,
-                     rng: np.random.Generator | Sequence[np.random.Generator] | None = None) -> np.ndarray:
+                     rng: np.random.Generator | Sequence[np.random.Generator] | None = None,
+                     rotations: np.ndarray | None = None) -> np.ndarray:
     """Scene-frame unit rays ``(lines, samples, N*N, 3)`` of every sub-sample of every pixel.
 
     Sample ``s`` of a line covers elevations (relative to the boresight)
@@ -95,11 +102,12 @@ def pixel_directions(instrument: Instrument, poses, oversampling: int | None = N
 
     ``poses``: one ``Pose`` or a sequence (one per line). ``rng``: ``None``
     (sub-sample centres), a Generator (the same jitter for every line) or one
-    Generator per line (what the renderer passes, from ``line_rng``).
+    Generator per line (what the renderer passes, from ``line_rng``). ``rotations``: the poses'
+    ``rotation_matrix`` ``(lines, 3, 3)`` if the caller holds them (the same bits as computed here).
     """
     n = instrument.oversampling if oversampling is None else int(oversampling)
-    angles = _pose_angles(poses)
-    lines = len(angles)
+    rot = pose_rotations(poses) if rotations is None else rotations  # (lines, 3, 3)
+    lines = len(rot)
     if rng is None or isinstance(rng, np.random.Generator):
         offsets = np.broadcast_to(subpixel_offsets(n, rng), (lines, n * n, 2))
     else:
@@ -111,7 +119,6 @@ def pixel_directions(instrument: Instrument, poses, oversampling: int | None = N
     elev = np.radians(instrument.scan_angle_start_deg) - (s[None, :, None] + offsets[:, None, :, 0]) * ifov
     azim = np.broadcast_to((offsets[:, None, :, 1] - 0.5) * ifov, elev.shape)
     body = np.stack([np.sin(azim) * np.cos(elev), np.cos(azim) * np.cos(elev), np.sin(elev)], -1)
-    rot = rotation_matrix(angles[:, 0], angles[:, 1], angles[:, 2])  # (lines, 3, 3)
     return np.einsum("lij,lskj->lski", rot, body)
 
 

@@ -414,6 +414,7 @@ class TexelGeometry:
         self.size_per_m = float(texel_rad) * bake.texel_px
         self.bake = bake
         self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._zenith: dict[tuple[bytes, int], float] = {}
 
     def ids(self, face, points, directions, range_m, down=None) -> np.ndarray:
         """The texel of each hit (``down``: levels finer than its range and incidence ask for)."""
@@ -467,8 +468,12 @@ class TexelGeometry:
         """Each texel's anisotropic sky weight (``sim.atmosphere.sky_view_weight`` of its rays) for this sun."""
         sun = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
         zen = float(np.arccos(np.clip(sun[2], -1.0, 1.0)))
-        # The CIE shape is relative to the zenith's radiance: s(d) = L(d) / L_zenith * s(zenith).
-        zenith_shape = float(atmos.sky_radiance_shape(np.array([0.0, 0.0, 1.0]), sun, sky_type))
+        # The CIE shape is relative to the zenith's radiance: s(d) = L(d) / L_zenith * s(zenith) (kept per sun:
+        # a light node's lines ask for the same one).
+        key = (sun.tobytes(), sky_type)
+        if key not in self._zenith:
+            self._zenith = {key: float(atmos.sky_radiance_shape(np.array([0.0, 0.0, 1.0]), sun, sky_type))}
+        zenith_shape = self._zenith[key]
         if sky_type not in self._tables:
             self._tables[sky_type] = _sky_tables(sky_type)
         out = np.empty(len(ids))
