@@ -1,6 +1,7 @@
 """The site's sky cache: the cached twin agrees with the per-sub-sample one within their sampling noise, is
 bit-identical whatever the chunking, the workers and whether its texels were cast now or read from disk, says
-in one line when a cache file is unreadable and casts it again, and is keyed by the scene and the code.
+in one line when a cache file is unreadable and casts it again, is keyed by the scene and the code, and computes
+a loaded texel's sky weight once per light node.
 
 The world is a small meshed one (a ground plane, a wall and a box traced by the real ``sim.tracer.Tracer``):
 the texels need faces.
@@ -203,3 +204,29 @@ def test_hits_close_together_share_a_texel_and_its_size_follows_the_range():
     assert near[0] == near[1] != near[2]
     far = geo.ids(face, P, D, np.full(3, 5000.0))          # ~4 m texels at 5 km: all three in one
     assert far[0] == far[1] == far[2]
+
+
+def test_a_loaded_texels_sky_weight_is_computed_once_per_light_node(tmp_path):
+    """``TexelStore.node_weights``: a loaded row's weight is asked of ``compute`` once per node, then kept; rows
+    cast since the last flush (negative references) are computed every time."""
+    ids = np.array([3, 7, 11], np.int64)
+    writer = sky_cache.TexelStore("k", 4, str(tmp_path))
+    writer.add(ids, np.zeros((3, 4), np.int8))
+    writer.flush()
+    store = sky_cache.TexelStore("k", 4, str(tmp_path))
+    asked = []
+
+    def compute(node):
+        def of(sel):
+            asked.append((node, int(sel.sum())))
+            return np.flatnonzero(sel) + 10.0 * node
+        return of
+
+    refs = store.rows[np.searchsorted(store.ids, ids)]
+    first = store.node_weights(0, refs, compute(0))
+    again = store.node_weights(0, refs[::-1], compute(0))
+    np.testing.assert_array_equal(again, first[::-1])
+    assert asked == [(0, 3)]
+    store.node_weights(32, refs, compute(32))
+    new = store.node_weights(32, np.array([refs[0], -2]), compute(32))
+    assert asked == [(0, 3), (32, 3), (32, 1)] and new[0] == first[0] + 320.0
