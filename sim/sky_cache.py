@@ -448,7 +448,7 @@ class TexelGeometry:
             if len(todo):
                 new = np.unique(tex[todo])
                 store.add(new, cast(new))
-        # Neighbouring hits mostly share a texel: the unique ones of the runs' heads (~10x fewer to sort).
+        # Neighbouring hits mostly share a texel: the unique ones of the runs' heads (~3.5x fewer to sort).
         head = np.ones(n, bool)
         head[1:] = tex[1:] != tex[:-1]
         heads = np.flatnonzero(head)
