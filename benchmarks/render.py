@@ -41,6 +41,7 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirna
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import contextlib  # noqa: E402
+import json  # noqa: E402
 import subprocess  # noqa: E402
 from dataclasses import replace  # noqa: E402
 import tempfile  # noqa: E402
@@ -117,12 +118,25 @@ class PeakMemory:
         self.peak = max(self.peak, self._sample())
 
 
-def ours(ctx: RenderContext) -> dict:
+def one_hour(hour: int, cache: str) -> None:
+    """Child process: render hour ``hour`` of the site whose sky cache is ``cache``; print its figures as JSON.
+
+    Each hour is a fresh process, as ``microscene process`` gives each record: its imports are done before
+    the clock starts, and what the render needs (the world, the sky cache, the kernels from numba's cache)
+    is built or loaded inside the timed call, every hour."""
+    ctx = full_context(START_UTC + np.timedelta64(hour, "h"), sky_bake=SkyBake(directory=cache))
     with tempfile.TemporaryDirectory() as tmp, PeakMemory() as mem:
         t = time.perf_counter()
         figures = render_to(Path(tmp), ctx, workers=WORKERS)
         wall = time.perf_counter() - t
-    return {"wall_s": wall, "peak_gb": mem.peak / 1e9, **figures}
+    print(json.dumps({"wall_s": wall, "peak_gb": mem.peak / 1e9, "render_s": figures["render_s"],
+                      "counts_s": figures["counts_s"]}))
+
+
+def ours(hour: int, cache: Path) -> dict:
+    done = subprocess.run([sys.executable, __file__, "--hour", str(hour), str(cache)], check=True,
+                          capture_output=True, text=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def cached_texels(cache: Path) -> tuple[int, int, float]:
@@ -233,9 +247,9 @@ def main():
         # Ours first, from a bare parent process (its peak memory is ours alone): the first hour of a new site
         # (its sky cache empty: the texels are cast as the hour meets them), then the next hour of the same
         # site (the sun an hour on, the same scene: the cache reused, by fresh worker processes).
-        ours_fig = ours(ctx)
+        ours_fig = ours(0, cache)
         texels, shards, cache_mb = cached_texels(cache)
-        second_fig = ours(full_context(START_UTC + np.timedelta64(1, "h"), sky_bake=ctx.sky_bake))
+        second_fig = ours(1, cache)
         _, shards_after, _ = cached_texels(cache)
     rays, rays_uncached, hit_frac = traced_rays(ctx, texels)
     open_ = np.flatnonzero(~ctx.shutter_closed)
@@ -272,4 +286,9 @@ def main():
 
 
 if __name__ == "__main__":
-    warm_jit() if sys.argv[1:] == ["--warm-jit"] else main()
+    if sys.argv[1:] == ["--warm-jit"]:
+        warm_jit()
+    elif sys.argv[1:2] == ["--hour"]:
+        one_hour(int(sys.argv[2]), sys.argv[3])
+    else:
+        main()

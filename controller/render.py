@@ -3,7 +3,7 @@
 Reads the record (poses from ``profile.prf``, line times and shutter states
 from ``lines.csv``, the atmosphere from ``met.csv``, the instrument, site and
 mount from the manifest), renders chunks of lines with ``sim.render`` on N
-local worker processes (a Dask ``LocalCluster``) or on a Dask distributed
+threads of this process (Dask's threaded scheduler) or on a Dask distributed
 cluster, and writes, as ENVI:
 
 - ``sim/radiance.hdr/img`` float32 [W m-2 sr-1 um-1], before the sensor's electronics;
@@ -12,10 +12,13 @@ cluster, and writes, as ENVI:
 
 Each line depends only on the context and its index, so the result is the same
 bit for bit whatever the number of chunks or workers. Memory is bounded by a
-chunk: the outputs are memory-mapped files, which local workers write
-themselves (a chunk's radiance does not travel back through the scheduler,
-nor a block of it out again for its counts); with ``--scheduler`` the results
-come back to this process, which writes them. Everything is written into
+chunk: the outputs are memory-mapped files, which local threads write
+themselves; with ``--scheduler`` the results come back to this process, which
+writes them. Local threads, not processes: on this project's 2-core machines a
+process per worker paid 2-3 s to start and import, built its own world and
+sky cache, and ran no faster per line (the two cores slow each other by ~30 %
+whatever shares them); the hour's second render went from 18-20 s to 11-15 s.
+Everything is written into
 ``sim/.partial`` first and moved into place at the end, so a failed render
 leaves no half twin.
 """
@@ -47,7 +50,7 @@ from sim.sky_cache import SkyBake
 
 def add_arguments(p) -> None:
     p.add_argument("record", help="the record folder")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: the CPU count)")
+    p.add_argument("--workers", type=int, default=None, help="local worker threads (default: the CPU count)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="a Dask distributed scheduler to use")
     p.add_argument("--chunk-lines", type=int, default=None, help="lines per task (default: about 4 tasks per worker)")
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: the collection's)")
@@ -160,23 +163,10 @@ def _chunks(ctx: RenderContext, workers: int, chunk_lines: int | None) -> list[l
     return [lit[i:i + n].tolist() for i in range(0, len(lit), n)]
 
 
-def _client(workers: int, scheduler: str | None):
-    import dask
-    from dask.distributed import Client, LocalCluster
+def _client(scheduler: str):
+    from dask.distributed import Client
 
-    # distributed gives its workers MALLOC_TRIM_THRESHOLD_=65536, which returns memory to the system after
-    # every line's temporaries (~20 % of a line's time in system calls); keep large blocks mapped instead.
-    # numpy asks for transparent huge pages for arrays of 4 MB and more; where the kernel compacts memory to
-    # find them (defrag "madvise", as on this project's VMs) a fresh 200 MB array took 2.9 s instead of 0.09 s,
-    # and a worker's first chunk (world, path tables, the sky cache) 7.5 s instead of 1.7 s (measured).
-    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 1 << 30,
-                     "distributed.nanny.pre-spawn-environ.NUMPY_MADVISE_HUGEPAGE": "0"})
-    if scheduler:
-        return Client(scheduler, timeout="30s"), None
-    # The scheduler serves its health/metrics routes even without a dashboard: a free loopback port, not 8787.
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                           host="127.0.0.1", silence_logs=40)
-    return Client(cluster), cluster
+    return Client(scheduler, timeout="30s")
 
 
 def _create(hdr: Path, lines: int, samples: int, bands: int, dtype, **meta) -> np.ndarray:
@@ -213,46 +203,27 @@ def _store_counts(files: dict[str, np.ndarray], lo: int, result) -> list[int]:
     return (lo + np.flatnonzero(sat.any(axis=(1, 2)))).tolist()
 
 
-def render_into(ctx: RenderContext, idx: list[int], out: str) -> None:
-    """A local worker's task: render lines ``idx`` and write them straight into the twin's files in ``out``
-    (the same machine's page cache: no radiance travels back through the scheduler)."""
-    _store_lines(_outputs(Path(out)), idx, render_lines(ctx, idx))
+def _distributed(client, ctx: RenderContext, chunks, blocks, files, log) -> tuple[float, list]:
+    """Render the chunks and make the counts of each block on a Dask cluster; (render seconds, saturated lines).
 
-
-def counts_into(ctx: RenderContext, out: str, lo: int, hi: int) -> list[int]:
-    """A local worker's task: the counts of lines ``[lo, hi)`` from the radiance in ``out``, written there; the
-    saturated lines."""
-    files = _outputs(Path(out), ("radiance", "raw"))
-    return _store_counts(files, lo, counts_lines(ctx, files["radiance"], lo, hi))
-
-
-def _distributed(client, ctx: RenderContext, out: Path, chunks, blocks, files, local: bool, log) -> tuple[float, list]:
-    """Render the chunks and make the counts of each block on the cluster; (render seconds, saturated lines).
-
-    The counts of a block go to the workers as soon as the radiance they read (the block and the PSF's halo)
-    is in, so the electronics run while the rest still renders instead of serially after it. ``local``: the
-    workers share this machine and write into ``out`` themselves; otherwise results come back here."""
+    Results come back to this process, which writes them. The counts of a block go to the workers as soon as
+    the radiance they read (the block and the PSF's halo) is in, so the electronics run while the rest still
+    renders instead of serially after it."""
     from dask.distributed import as_completed
 
     t0 = time.perf_counter()
     missing = scene_lines(ctx).copy()  # radiance still to come (dark lines beyond the PSF's reach need none)
     pending, saturated = list(blocks), []
     shipped = client.scatter(ctx, broadcast=True)
-    if local:
-        futures = {client.submit(render_into, shipped, idx, str(out), pure=False): ("radiance", idx) for idx in chunks}
-    else:
-        futures = {client.submit(render_lines, shipped, idx, pure=False): ("radiance", idx) for idx in chunks}
+    futures = {client.submit(render_lines, shipped, idx, pure=False): ("radiance", idx) for idx in chunks}
     queue = as_completed(futures)
 
     def submit_ready():
         for lo, hi in [b for b in pending if not missing[slice(*counts_window(ctx, *b))].any()]:
             pending.remove((lo, hi))
-            if local:
-                f = client.submit(counts_into, shipped, str(out), lo, hi, pure=False, priority=1)
-            else:
-                w0, w1 = counts_window(ctx, lo, hi)
-                block = client.scatter(np.array(files["radiance"][w0:w1]))  # as data, not inside the task graph
-                f = client.submit(counts_lines, shipped, block, lo, hi, w0, pure=False, priority=1)
+            w0, w1 = counts_window(ctx, lo, hi)
+            block = client.scatter(np.array(files["radiance"][w0:w1]))  # as data, not inside the task graph
+            f = client.submit(counts_lines, shipped, block, lo, hi, w0, pure=False, priority=1)
             futures[f] = ("counts", lo)
             queue.add(f)
 
@@ -262,10 +233,9 @@ def _distributed(client, ctx: RenderContext, out: Path, chunks, blocks, files, l
         kind, key = futures.pop(fut)
         result = fut.result()
         if kind == "counts":
-            saturated += result if local else _store_counts(files, key, result)
+            saturated += _store_counts(files, key, result)
             continue
-        if not local:
-            _store_lines(files, key, result)
+        _store_lines(files, key, result)
         missing[key] = False
         done += 1
         log(f"render: {done}/{len(chunks)} chunks")
@@ -275,6 +245,46 @@ def _distributed(client, ctx: RenderContext, out: Path, chunks, blocks, files, l
     if pending:
         raise RuntimeError(f"render: counts of lines {pending[0]} never became ready")
     return t_render, saturated
+
+
+def _threaded(ctx: RenderContext, chunks, blocks, files, workers: int, log) -> tuple[float, list]:
+    """Render the chunks and make the counts of each block on ``workers`` threads of this process (Dask's
+    threaded scheduler); (render seconds, saturated lines).
+
+    The threads share one world and one sky cache (``sim.render`` builds them once per process) and write
+    straight into the twin's memory-mapped files; the tracer's and the shading's kernels release the GIL. A
+    block's counts depend on the chunks that render the radiance it reads (the block and the PSF's halo), so
+    they run as soon as those are in."""
+    import dask
+    from dask.callbacks import Callback
+
+    owner = np.full(ctx.lines, -1, np.int64)
+    for c, idx in enumerate(chunks):
+        owner[idx] = c
+
+    def render(idx):
+        _store_lines(files, idx, render_lines(ctx, idx))
+
+    def counts(lo, hi, *_rendered):
+        return _store_counts(files, lo, counts_lines(ctx, files["radiance"], lo, hi))
+
+    graph: dict = {("radiance", c): (render, idx) for c, idx in enumerate(chunks)}
+    for lo, hi in blocks:
+        need = np.unique(owner[slice(*counts_window(ctx, lo, hi))])
+        graph[("counts", lo)] = (counts, lo, hi, *[("radiance", int(c)) for c in need[need >= 0]])
+    t0 = time.perf_counter()
+    progress = {"done": 0, "t_render": 0.0 if not chunks else None}
+
+    def posttask(key, result, dsk, state, worker_id):
+        if key[0] == "radiance":
+            progress["done"] += 1
+            log(f"render: {progress['done']}/{len(chunks)} chunks")
+            if progress["done"] == len(chunks):
+                progress["t_render"] = time.perf_counter() - t0
+
+    with Callback(posttask=posttask):
+        results = dask.threaded.get(graph, [("counts", lo) for lo, _ in blocks], num_workers=workers)
+    return progress["t_render"], [i for lines in results for i in lines]
 
 
 def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str | None = None,
@@ -302,14 +312,14 @@ def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str
         t_render = time.perf_counter() - t0
         rad = files["radiance"]
         saturated = [i for lo, hi in blocks for i in _store_counts(files, lo, counts_lines(ctx, rad, lo, hi))]
-    else:
-        client, cluster = _client(workers, scheduler)
+    elif scheduler:
+        client = _client(scheduler)
         try:
-            t_render, saturated = _distributed(client, ctx, out, chunks, blocks, files, scheduler is None, log)
+            t_render, saturated = _distributed(client, ctx, chunks, blocks, files, log)
         finally:
             client.close()
-            if cluster is not None:
-                cluster.close()
+    else:
+        t_render, saturated = _threaded(ctx, chunks, blocks, files, workers, log)
     for a in files.values():
         _flush(a)
     return {"render_s": t_render, "counts_s": time.perf_counter() - t0 - t_render, "chunks": len(chunks),
@@ -334,7 +344,7 @@ def run(record: Path, *, workers: int | None = None, scheduler: str | None = Non
     partial = rec.path / f".{out_name}.partial"
     shutil.rmtree(partial, ignore_errors=True)
     figures = render_to(partial, ctx, workers=workers, scheduler=scheduler, chunk_lines=chunk_lines, log=log)
-    # The names come from the scene alone: the parent never builds the tracer the workers trace with.
+    # The names come from the scene alone (with --scheduler this process builds no tracer).
     names = ctx.world.names()
     envi.write_text_atomic(partial / "truth.json", json.dumps({
         "materials": dict(enumerate(names["materials"])), "objects": dict(enumerate(names["objects"])),

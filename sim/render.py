@@ -6,7 +6,8 @@ Two stages, both pure (no files) and both bit-identical whatever the chunking:
   its own (its pose, its UTC time and so its sun, its random streams
   ``sim.sensor.line_rng(seed, stream, line)``), so a chunk is just a list of
   lines. The world (scene, tracer, material table) is built lazily once per
-  worker process and cached, so a ``RenderContext`` is small to ship.
+  process and cached (its threads share it: the kernels release the GIL), so
+  a ``RenderContext`` is small to ship.
 * ``counts_lines(context, radiance, lo, hi)``: the sensor's electronics over a
   block of the *assembled* radiance image: the PSF over each open-shutter run
   of lines (read with a halo of ``psf_halo_lines`` lines on either side, so
@@ -56,6 +57,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -196,6 +198,8 @@ class RenderContext:
 # --- the world, once per process ---------------------------------------------------------------------------------
 
 _CACHE: dict[str, Any] = {}
+#: Held while a cached value is made: threads of one process (a threaded local cluster) build one world, not two.
+_CACHE_LOCK = threading.RLock()
 
 
 def _digest(obj) -> str:
@@ -205,10 +209,18 @@ def _digest(obj) -> str:
 def _cached(kind: str, key_obj, make):
     """One cached value per kind (the latest key), so a worker holds one world, not every world it saw."""
     key = _digest(key_obj)
-    hit = _CACHE.get(kind)
-    if hit is None or hit[0] != key:
-        _CACHE[kind] = hit = (key, make())
+    with _CACHE_LOCK:
+        hit = _CACHE.get(kind)
+        if hit is None or hit[0] != key:
+            _CACHE[kind] = hit = (key, make())
     return hit[1]
+
+
+def forget_worlds() -> None:
+    """Drop this process's cached worlds, scans and texel geometry (the next render builds them again, as a
+    fresh process would)."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
 
 
 #: Range nodes [m] of the scan's path tables: 0 and 480 log-spaced from 0.5 m to 50 km (ratio 1.024).
@@ -404,7 +416,7 @@ def _baked_background(scan: _Scan, ctx: RenderContext, hits, h, dirs, line: int)
     return (tex.materials < 0).mean(axis=1)[tex.row], weight[tex.row], tex.materials, tex.row
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _background_shares(bg_mat, nm):
     """Each row's distinct background materials (first seen first, -1 padded) and their shares of the rays
     that hit something: ``(n, D)`` int64 and float64, D = min(rays, nm)."""
@@ -430,7 +442,7 @@ def _background_shares(bg_mat, nm):
     return mats, shares
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _slot(keys, coef, n, key):
     """The row of ``key`` among the first ``n`` of ``keys`` (appended, its ``coef`` row zeroed, if new) and the
     new count: a pixel's few (range node, row) pairs and range nodes, found by a short linear search."""
@@ -443,7 +455,7 @@ def _slot(keys, coef, n, key):
     return n, n + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _accumulate(pix, mat, textured, z, own, a_sun, w_sky, f_bg, a_spec, r_spec, node, frac, phase, bg_row,
                 bg_m, bg_c, sun, sky, back, own_sun, own_sky, own_back, e_sun, e_sky, tau, bg_ratio, lu, out):
     """Sum each hit ray's band radiance into its pixel: ``out[pix] += surface + L_u`` (``pix`` non-decreasing).
@@ -603,7 +615,7 @@ def _line_light(scan: _Scan, ctx: RenderContext, line: int):
     return irr, tuple(_lerp(x, y, w) for x, y in zip(ta, tb))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lerp(x, y, w):
     """``(1 - w) * x + w * y`` in one pass (numpy's three, in the same order: the same bits)."""
     a, fx, fy = 1 - w, x.ravel(), y.ravel()
@@ -678,7 +690,7 @@ def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat, range
             (l_b * r * (irr.E_global_horizontal / np.pi)) @ m.T)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _mode_row(ids, ignore):
     """Most frequent value of ``ids`` (ties: the first's); a value equal to ``ignore`` (if >= -1: -1 means
     none) wins only where nothing else is there (``_mode``)."""
@@ -695,7 +707,7 @@ def _mode_row(ids, ignore):
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _truth(hit, mat, obj, vis, F, t, material, fraction, material2, fraction2, objects, shadow, sky_view, range_m):
     """The truth images of one line's pixels from their ``(samples, k)`` sub-samples (``render_lines``)."""
     n, k = hit.shape

@@ -167,7 +167,7 @@ def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int 
     return out.astype(dtype, copy=False)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _reflected(i, n):
     """Index ``i`` folded into ``[0, n)`` as scipy.ndimage's "reflect" mode extends a line (d c b a | a b c d)."""
     while i < 0 or i >= n:
@@ -175,7 +175,7 @@ def _reflected(i, n):
     return i
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _symmetric_pass(x, w, axis, out):
     """``scipy.ndimage.correlate1d(x, w, axis, mode="reflect")`` of a cube ``(lines, samples, bands)`` along axis
     0 or 1, for a symmetric odd ``w``: the same sums in the same order as scipy's symmetric-filter loop
@@ -315,7 +315,7 @@ def to_counts(radiance: np.ndarray, gain, bias, bit_depth: int,
     return np.clip(np.nan_to_num(q, nan=full_scale), 0, full_scale).astype(np.uint16), saturated
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _counts_kernel(radiance, gain, bias, noise, full_scale, counts, saturated):
     """``to_counts`` of a cube ``(lines, samples, bands)``: bias ``(lines, bands)``, noise None or the cube's
     shape; round half to even, out-of-range (NaN included) flagged and held at the ADC's limits."""

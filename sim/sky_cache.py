@@ -41,6 +41,7 @@ import hashlib
 import os
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -92,7 +93,7 @@ class SkyBake:
 # --- texels ------------------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _texel_id(f, P, D, rng_m, down, size_per_m, faces, V, fn, edge):
     """Texel id of a hit on face ``f``: ((face * 2 + side) * 32 + level) << 34 | sub-cell; ``down`` levels
     finer than the range asks for."""
@@ -125,14 +126,14 @@ def _texel_id(f, P, D, rng_m, down, size_per_m, faces, V, fn, edge):
     return (((f * 2 + side) * _LEVELS + level) << 34) | sub
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _texel_ids(face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, out):
     """``_texel_id`` of each hit (face >= 0)."""
     for i in range(face.shape[0]):
         out[i] = _texel_id(face[i], P[i], D[i], rng_m[i], down[i], size_per_m, faces, V, fn, edge)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _search(table, t):
     """Index of ``t`` in the sorted ``table``, -1 if absent."""
     lo, hi = 0, table.shape[0]
@@ -145,7 +146,7 @@ def _search(table, t):
     return lo if lo < table.shape[0] and table[lo] == t else -1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, refine_sky, max_refine,
                     ids_a, rows_a, mat_a, ids_b, rows_b, mat_b, tex, ref):
     """For each hit ``todo[i]``: its texel (refined while dark, ``TexelGeometry.texels_of``) and where the
@@ -185,7 +186,7 @@ def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edg
             down[i] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _splitmix(x):
     x = x + np.uint64(0x9E3779B97F4A7C15)
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -193,7 +194,7 @@ def _splitmix(x):
     return x ^ (x >> np.uint64(31))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _unit_frame(nx, ny, nz):
     """The unit normal and an orthonormal tangent and bitangent around it (the frame a texel's rays are drawn
     in, by both the sky weights and the rays themselves: the same directions)."""
@@ -208,7 +209,7 @@ def _unit_frame(nx, ny, nz):
     return nx, ny, nz, tx, ty, tz, ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _texel_point(t, faces, V, fn, edge):
     """Centroid and facing unit normal of texel ``t``."""
     sub = t & ((1 << 34) - 1)
@@ -230,7 +231,7 @@ def _texel_point(t, faces, V, fn, edge):
     return px, py, pz, sgn * fn[f, 0], sgn * fn[f, 1], sgn * fn[f, 2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _uniform(h):
     return (h >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
@@ -251,7 +252,7 @@ def _sky_tables(sky_type: int) -> tuple[np.ndarray, np.ndarray]:
     return grad, np.exp(d * chi)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _lerp(table, x, scale):
     f = x * scale
     j = min(int(f), table.shape[0] - 2)
@@ -259,7 +260,7 @@ def _lerp(table, x, scale):
     return table[j] + t * (table[j + 1] - table[j])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _turn(v):
     """cos and sin of 2 pi v (v in [0, 1)) to ~1e-15, inlined: the nearest quarter turn exactly, the rest
     (within +-pi/4) by its Taylor series, where two libm calls cost more than the rest of a sky ray."""
@@ -284,7 +285,7 @@ def _turn(v):
 _DRAW_BLOCK = 64
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _cosine_direction(v1, v2):
     """A cosine-weighted direction ``(x, y, z)`` in a texel's frame (z along its normal) from two uniform draws
     (Malley's method: a uniform point of the unit disk, the azimuth through ``_turn``, lifted to the hemisphere)."""
@@ -293,7 +294,7 @@ def _cosine_direction(v1, v2):
     return r * cp, r * sp, np.sqrt(max(0.0, 1.0 - v1))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _block_draws(ids, i0, m, k, s, h, u1, u2):
     """The ``k`` ray draws (two uniforms each, hashed from the seed and the texel) of texels ``ids[i0:i0 + m]``
     into rows 0..m-1 of ``u1``, ``u2``. Each texel's hashes form a serial chain; stepping ``m`` chains at once
@@ -309,7 +310,7 @@ def _block_draws(ids, i0, m, k, s, h, u1, u2):
             h[q] = x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_rad, zenith_shape, grad_t, expd_t,
                        out):
     """pi/k sum over the texel's sky rays of the CIE sky shape s(d) (``sim.atmosphere.sky_view_weight``),
@@ -347,7 +348,7 @@ def _texel_sky_weights(ids, mat, seed, faces, V, fn, edge, sun, cie, sun_zenith_
             out[i] = np.pi * zenith_shape * acc / (ref * k)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _texel_rays(ids, k, seed, faces, V, fn, edge, O_out, D_out):
     """The ``k`` cosine-weighted rays of each texel (texel-major): from its centroid lifted along its facing
     normal as ``sim.tracer_kernels.surface_rays`` lifts them, in the directions of its draws (Malley's method,
@@ -373,7 +374,7 @@ def _texel_rays(ids, k, seed, faces, V, fn, edge, O_out, D_out):
                 D_out[o, 2] = x * tz + y * bz + z * nz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_frames(V, F, fn, edge):
     """Each face's unit normal (zero for a degenerate one) and longest edge, in one pass (each worker builds
     them every hour: numpy's temporaries over ~5e5 faces took ~0.6 s). The same operations, in numpy's order."""
@@ -504,12 +505,28 @@ def _warn(msg: str) -> None:
     print(f"sky cache: {msg}", file=sys.stderr, flush=True)
 
 
+@dataclass
+class _Pending:
+    """One thread's part of a ``TexelStore``: what it cast since its last flush (rows appended to a buffer,
+    found through a sorted index of their ids) and, per loaded row, its last sky weight and that weight's
+    light node (``TexelStore.node_weights``)."""
+
+    ids: np.ndarray
+    rows: np.ndarray
+    buf: np.ndarray
+    weight: np.ndarray
+    weight_node: np.ndarray
+    n: int = 0
+
+
 class TexelStore:
     """Cast texels: their ids and the material (int8, -1 sky) each of their rays met.
 
     What was loaded is ``mat`` (the shards' rows as read), found through ``ids`` (sorted, unique) and
-    ``rows`` (each id's row of ``mat``); what was cast since the last flush (this ``render_lines`` call) sits
-    in a buffer with a sorted index of its own, written out and dropped at ``flush``.
+    ``rows`` (each id's row of ``mat``), read-only once loaded and shared by the threads of a process. What
+    a thread cast since its last flush (its ``render_lines`` call) is its own (``_Pending``), written out and
+    dropped at its ``flush``: threads never write what another reads, and a texel two of them cast is the
+    same bits.
     """
 
     def __init__(self, key: str, rays: int, directory: str | None):
@@ -518,17 +535,19 @@ class TexelStore:
         self.ids = np.zeros(0, np.int64)
         self.rows = np.zeros(0, np.int64)
         self.mat = np.zeros((0, rays), np.int8)
-        # Cast since the last flush: rows appended to a buffer, found through a sorted index of their ids.
-        self._new_ids = np.zeros(0, np.int64)
-        self._new_rows = np.zeros(0, np.int64)
-        self._buf = np.zeros((1024, rays), np.int8)
-        self._n = 0
         self.loaded_files = 0
         if self.folder is not None and self.folder.is_dir():
             self._load()
-        # Per loaded row: its last sky weight and the light node it was for (``node_weights``).
-        self._weight = np.zeros(len(self.mat))
-        self._weight_node = np.full(len(self.mat), -1, np.int64)
+        self._local = threading.local()
+
+    @property
+    def _mine(self) -> _Pending:
+        p = getattr(self._local, "pending", None)
+        if p is None:
+            p = self._local.pending = _Pending(np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                               np.zeros((1024, self.rays), np.int8), np.zeros(len(self.mat)),
+                                               np.full(len(self.mat), -1, np.int64))
+        return p
 
     def _read(self, path: Path):
         """A shard's ``(ids, mat)``, or None if it is gone or unreadable (then removed, to be cast again)."""
@@ -568,56 +587,60 @@ class TexelStore:
             self.mat = np.concatenate(mats)
 
     def tables(self):
-        """``(ids, rows, mat)`` of what was loaded and of what was cast since the last flush (``_resolve_texels``)."""
-        return self.ids, self.rows, self.mat, self._new_ids, self._new_rows, self._buf
+        """``(ids, rows, mat)`` of what was loaded and of what this thread cast since its last flush
+        (``_resolve_texels``)."""
+        p = self._mine
+        return self.ids, self.rows, self.mat, p.ids, p.rows, p.buf
 
     def rows_of(self, ref: np.ndarray) -> np.ndarray:
         """The ``(n, rays)`` materials of references into ``tables()`` (>= 0: loaded row, else -2 - new row)."""
         out = np.empty((len(ref), self.rays), np.int8)
         old = ref >= 0
         out[old] = self.mat[ref[old]]
-        out[~old] = self._buf[-2 - ref[~old]]
+        out[~old] = self._mine.buf[-2 - ref[~old]]
         return out
 
     def node_weights(self, node: int, refs: np.ndarray, compute) -> np.ndarray:
         """Sky weights of the texels ``refs`` at the sun of light node ``node``: a loaded row's is kept for the
-        node's next lines, the others come from ``compute(selection)`` (a boolean mask of ``refs``)."""
+        node's next lines (by this thread), the others come from ``compute(selection)`` (a boolean mask of
+        ``refs``)."""
+        p = self._mine
         out = np.empty(len(refs))
         old = refs >= 0
         known = np.zeros(len(refs), bool)
-        known[old] = self._weight_node[refs[old]] == node
-        out[known] = self._weight[refs[known]]
+        known[old] = p.weight_node[refs[old]] == node
+        out[known] = p.weight[refs[known]]
         todo = ~known
         if todo.any():
             out[todo] = compute(todo)
             keep = todo & old
-            self._weight[refs[keep]] = out[keep]
-            self._weight_node[refs[keep]] = node
+            p.weight[refs[keep]] = out[keep]
+            p.weight_node[refs[keep]] = node
         return out
 
     def add(self, ids: np.ndarray, mat) -> None:
         """Keep the just cast texels ``ids`` (sorted, unique, none already here) with their materials."""
+        p = self._mine
         m = np.asarray(mat, np.int8).reshape(len(ids), self.rays)
-        self._append(ids, m, np.searchsorted(self._new_ids, ids))
-
-    def _append(self, ids: np.ndarray, mat: np.ndarray, at: np.ndarray) -> None:
-        n, k = self._n, len(ids)
-        if n + k > len(self._buf):
-            grown = np.zeros((max(2 * len(self._buf), n + k), self.rays), np.int8)
-            grown[:n] = self._buf[:n]
-            self._buf = grown
-        self._buf[n:n + k] = mat
-        self._n = n + k
-        self._new_ids = np.insert(self._new_ids, at, ids)
-        self._new_rows = np.insert(self._new_rows, at, np.arange(n, n + k))
+        n, k = p.n, len(ids)
+        if n + k > len(p.buf):
+            grown = np.zeros((max(2 * len(p.buf), n + k), self.rays), np.int8)
+            grown[:n] = p.buf[:n]
+            p.buf = grown
+        p.buf[n:n + k] = m
+        p.n = n + k
+        at = np.searchsorted(p.ids, ids)
+        p.ids = np.insert(p.ids, at, ids)
+        p.rows = np.insert(p.rows, at, np.arange(n, n + k))
 
     def flush(self) -> Path | None:
-        """Merge the texels cast since the last flush and write them as one shard (atomically); the shard's
-        path, or None if none were cast or there is no folder."""
-        if not len(self._new_ids):
+        """Merge the texels this thread cast since its last flush and write them as one shard (atomically);
+        the shard's path, or None if none were cast or there is no folder."""
+        p = self._mine
+        if not len(p.ids):
             return None
-        ids, mat = self._new_ids, self._buf[self._new_rows]
-        self._new_ids, self._new_rows, self._n = np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+        ids, mat = p.ids, p.buf[p.rows]
+        p.ids, p.rows, p.n = np.zeros(0, np.int64), np.zeros(0, np.int64), 0
         # Not merged into what was loaded: a worker's chunks are seldom neighbours, and merging every chunk
         # into a growing table costs more than casting again the few texels two chunks share (the same bits).
         if self.folder is None:

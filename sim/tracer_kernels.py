@@ -16,7 +16,7 @@ from numba import njit
 from sim.embree import INVALID, intersect1, occluded1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ray_buffer():
     """An aligned RTCRayHit as float32 and uint32 views of the same 32 floats (one per kernel call)."""
     raw = np.empty(36, np.float32)
@@ -25,7 +25,7 @@ def ray_buffer():
     return f, f.view(np.uint32)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _set_ray(f, w, ox, oy, oz, dx, dy, dz):
     f[0], f[1], f[2], f[3] = ox, oy, oz, 0.0
     f[4], f[5], f[6], f[7] = dx, dy, dz, 0.0
@@ -35,7 +35,7 @@ def _set_ray(f, w, ox, oy, oz, dx, dy, dz):
         w[q] = INVALID
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def intersect(scene, f, w, ox, oy, oz, dx, dy, dz):
     """Closest hit of one ray (tnear 0): its face, -1 for a miss; ``f[8]`` is then t, ``f[15]``, ``f[16]`` u, v."""
     _set_ray(f, w, ox, oy, oz, dx, dy, dz)
@@ -43,7 +43,7 @@ def intersect(scene, f, w, ox, oy, oz, dx, dy, dz):
     return -1 if w[17] == INVALID else np.int64(w[17])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def occluded(scene, f, w, ox, oy, oz, dx, dy, dz):
     """Whether the ray (tnear 0, unbounded) meets anything (Embree sets tfar to -inf when it does)."""
     _set_ray(f, w, ox, oy, oz, dx, dy, dz)
@@ -51,7 +51,7 @@ def occluded(scene, f, w, ox, oy, oz, dx, dy, dz):
     return f[8] < 0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _texel_index(k, u, v, offset, shape, repeat, tile):
     rows, cols, nb = shape[k, 0], shape[k, 1], shape[k, 2]
     s = u * repeat[k, 0]
@@ -67,7 +67,7 @@ def _texel_index(k, u, v, offset, shape, repeat, tile):
     return offset[k] + (row * cols + col) * nb, nb
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cast(scene, O, D, prim_out, t_out, bu_out, bv_out):
     """Closest hits of float32 rays: face (-1 for a miss), t (float32, inf for a miss) and barycentrics.
 
@@ -80,7 +80,7 @@ def cast(scene, O, D, prim_out, t_out, bu_out, bv_out):
         t_out[i], bu_out[i], bv_out[i] = f[8], f[15], f[16]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def resolve_materials(prim, bu, bv, faces, uvs, face_material, face_mmap, mdata, moff, mshape, mrep, mtile,
                       mat_out, uv_out):
     """Material (map applied, -1 = NULL) and UV of each hit; prim < 0 gives material -1, uv 0."""
@@ -106,7 +106,7 @@ def resolve_materials(prim, bu, bv, faces, uvs, face_material, face_mmap, mdata,
             mat_out[i] = face_material[f]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def closest_hits(scene, O, D, max_layers, faces, uvs, face_material, face_mmap, mdata, moff, mshape, mrep, mtile,
                  face_out, t_out, mat_out, uv_out):
     """Closest non-NULL hit of each float32 ray: face (-1: a miss, or still NULL after ``max_layers``
@@ -153,7 +153,7 @@ def closest_hits(scene, O, D, max_layers, faces, uvs, face_material, face_mmap, 
         face_out[todo[j]] = -1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pass_layer(prim, bu, bv, tfar, O, D, todo, out, opaque, factor, cutoff, faces, uvs, face_material, face_mmap,
                mdata, moff, mshape, mrep, mtile, O_next, todo_next):
     """One layer of the walk of rays ``todo`` (origins ``O``, hits ``prim``...) through see-through faces;
@@ -198,7 +198,7 @@ def pass_layer(prim, bu, bv, tfar, O, D, todo, out, opaque, factor, cutoff, face
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def walk_rays(scene, O, D, todo, out, opaque, factor, cutoff, max_layers, faces, uvs, face_material, face_mmap,
               mdata, moff, mshape, mrep, mtile):
     """Walk the float32 rays ``todo`` hit by hit, layer by layer (``pass_layer``), updating ``out``; after
@@ -225,7 +225,7 @@ def walk_rays(scene, O, D, todo, out, opaque, factor, cutoff, max_layers, faces,
         out[todo[j]] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def unoccluded(scene, O, D, out):
     """``out[i]`` = 0 where the float32 ray meets anything (an any-hit query)."""
     f, w = ray_buffer()
@@ -234,7 +234,7 @@ def unoccluded(scene, O, D, out):
             out[i] = 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _meets_boxes(O, D, i, lo, hi):
     """Whether the half-line of ray ``i`` meets any box ``lo``-``hi`` (nb, 3) (slab test)."""
     for b in range(lo.shape[0]):
@@ -255,7 +255,7 @@ def _meets_boxes(O, D, i, lo, hi):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sky_free(scene, O, D, lo, hi, opaque, factor, cutoff, max_layers, faces, uvs, face_material, face_mmap, mdata,
              moff, mshape, mrep, mtile, out):
     """1 where the float32 ray reaches the sky, else 0. An any-hit query settles each ray but the blocked
@@ -277,7 +277,7 @@ def sky_free(scene, O, D, lo, hi, opaque, factor, cutoff, max_layers, faces, uvs
               mdata, moff, mshape, mrep, mtile)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def hit_attributes(face, O, D, t, uv, fn, tangents, face_object, face_group, face_bmap, bdata, boff, bshape, brep,
                    btile,
                    bstrength, face_tmap, tdata, toff, tshape, trep, ttile,
@@ -329,7 +329,7 @@ def hit_attributes(face, O, D, t, uv, fn, tangents, face_object, face_group, fac
                 tz_out[i, b] = np.nan
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def surface_rays(P, N, k, u1, u2, sun, O_out, D_out):
     """Rays leaving surface points: origins lifted along the unit normal (4x the re-cast offset).
 

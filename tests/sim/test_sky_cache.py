@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import sim.render as render
+from controller import envi
 import sim.sky_cache as sky_cache
 from sim import atmosphere as atmos
 from sim.materials import MATERIALS as LIBRARY
@@ -230,3 +231,50 @@ def test_a_loaded_texels_sky_weight_is_computed_once_per_light_node(tmp_path):
     store.node_weights(32, refs, compute(32))
     new = store.node_weights(32, np.array([refs[0], -2]), compute(32))
     assert asked == [(0, 3), (32, 3), (32, 1)] and new[0] == first[0] + 320.0
+
+
+def test_each_thread_keeps_what_it_casts_and_all_share_what_was_loaded(tmp_path):
+    """``TexelStore`` in a threaded render: what one thread cast is its own until its flush (another thread
+    never reads a buffer being grown), what was loaded from disk is every thread's."""
+    import threading
+
+    writer = sky_cache.TexelStore("k", 4, str(tmp_path))
+    writer.add(np.array([3, 7], np.int64), np.ones((2, 4), np.int8))
+    writer.flush()
+    store = sky_cache.TexelStore("k", 4, str(tmp_path))
+    cast, seen = threading.Event(), {}
+
+    def caster():
+        store.add(np.array([5], np.int64), np.full((1, 4), 2, np.int8))
+        seen["caster"] = store.tables()[3].tolist()
+        cast.set()
+
+    def reader():
+        cast.wait(timeout=30)
+        seen["reader"] = store.tables()[3].tolist()
+        seen["loaded"] = store.tables()[0].tolist()
+
+    threads = [threading.Thread(target=f) for f in (caster, reader)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=30)
+    assert seen == {"caster": [5], "reader": [], "loaded": [3, 7]}
+
+
+@pytest.mark.timeout(180)
+def test_a_threaded_render_with_the_cache_has_the_bits_of_one_thread_cold_or_warm(context, tmp_path):
+    from controller.render import render_to
+    from sim.render import render_scan
+
+    ctx = _cached(context, tmp_path / "cache")
+    _fresh_worker()
+    ref = render_scan(_cached(context), chunk_lines=LINES)
+    for run in ("cold", "warm"):
+        _fresh_worker()
+        out = tmp_path / run
+        render_to(out, ctx, workers=3, chunk_lines=2)              # 7 chunks on 3 threads
+        for key in ("radiance", "sky_view", "material"):
+            got = np.asarray(envi.open_cube(out / f"{key}.hdr"))
+            assert got.tobytes() == np.ascontiguousarray(ref[key].reshape(got.shape)).tobytes(), (run, key)
+        assert np.asarray(envi.open_cube(out / "raw.hdr")).tobytes() == ref["counts"].tobytes(), run
