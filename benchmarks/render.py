@@ -2,7 +2,7 @@
 
 Ours: the whole twin as ``microscene render`` makes it (1600 open lines x 800 samples x 70 bands plus 50 dark
 lines at each end, 3x3 sub-samples per pixel, a sun shadow ray per hit and the background rays of the site's
-sky cache, the atmosphere, PSF, noise and counts, ENVI files) on a Dask LocalCluster of 2 processes, from a
+sky cache, the atmosphere, PSF, noise and counts, ENVI files) on 2 threads (Dask's threaded scheduler), from a
 context built here as the collection would log it: MISI from ``configs/sensors/misi.toml``, the mount of
 ``configs/collection/hourly.toml``, the turntable at one IFOV per line from the start angle, 20 Hz line times
 from 2003-08-28 10:00 EDT (14:00 UTC), a default atmosphere and the MicroScene of
@@ -18,7 +18,9 @@ the ``direct`` integrator with 1 emitter sample and 16 BSDF (cosine) samples per
 
 Ours renders two hours of one site: the first with the site's sky cache empty (``sim.sky_cache``: background
 rays cast per surface texel as the hour meets them, ``full_panorama_s``), then the next hour (the sun an hour
-on; ``second_hour_s``), whose fresh workers reuse the cache and trace only the primary and shadow rays.
+on; ``second_hour_s``), which reuses the cache and traces only the primary and shadow rays. Each hour runs in a
+fresh process, as ``microscene process`` gives each record: the world is built and the cache and the kernels
+loaded inside the timed call, every hour.
 
 Before either, a child process compiles the numba kernels into their on-disk cache (``jit_warmup_s``, once per
 checkout: a fresh clone's first render pays it, later ones load the kernels).
@@ -246,7 +248,7 @@ def main():
         open_lines = int((~ctx.shutter_closed).sum())
         # Ours first, from a bare parent process (its peak memory is ours alone): the first hour of a new site
         # (its sky cache empty: the texels are cast as the hour meets them), then the next hour of the same
-        # site (the sun an hour on, the same scene: the cache reused, by fresh worker processes).
+        # site (the sun an hour on, the same scene: the cache reused), each in a fresh process.
         ours_fig = ours(0, cache)
         texels, shards, cache_mb = cached_texels(cache)
         second_fig = ours(1, cache)
