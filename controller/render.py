@@ -257,6 +257,7 @@ def _threaded(ctx: RenderContext, chunks, blocks, files, workers: int, log) -> t
     they run as soon as those are in."""
     import dask
     from dask.callbacks import Callback
+    from threadpoolctl import threadpool_limits
 
     owner = np.full(ctx.lines, -1, np.int64)
     for c, idx in enumerate(chunks):
@@ -282,7 +283,9 @@ def _threaded(ctx: RenderContext, chunks, blocks, files, workers: int, log) -> t
             if progress["done"] == len(chunks):
                 progress["t_render"] = time.perf_counter() - t0
 
-    with Callback(posttask=posttask):
+    # One BLAS thread each: OpenBLAS's own threads spin against the render's (the second hour took 21 s instead
+    # of 13 with them, measured).
+    with Callback(posttask=posttask), threadpool_limits(limits=1, user_api="blas"):
         results = dask.threaded.get(graph, [("counts", lo) for lo, _ in blocks], num_workers=workers)
     return progress["t_render"], [i for lines in results for i in lines]
 
