@@ -677,6 +677,9 @@ def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat, range
     """Sun, sky and background band products ``(n, B)``, through the path, of textured hits whose family
     curve clips at [0, 1], from their spectra (``family_curve``): the products are not linear in z there."""
     wl, m, lib, table = scan.world.materials.wavelength_nm, scan.bands, scan.world.library, scan.world.materials
+    if not len(mat):  # most lines (~2 in 3 on the MicroScene): no spectra to integrate
+        empty = np.zeros((0, m.shape[0]))
+        return empty, empty, empty
     r = np.zeros((len(mat), wl.size))
     for j in np.unique(mat):
         sel = mat == j

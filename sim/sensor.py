@@ -117,8 +117,9 @@ def pixel_directions(instrument: Instrument, poses, oversampling: int | None = N
     ifov = np.radians(instrument.ifov_deg)
     s = np.arange(instrument.pixels_per_line, dtype=float)
     elev = np.radians(instrument.scan_angle_start_deg) - (s[None, :, None] + offsets[:, None, :, 0]) * ifov
-    azim = np.broadcast_to((offsets[:, None, :, 1] - 0.5) * ifov, elev.shape)
-    body = np.stack([np.sin(azim) * np.cos(elev), np.cos(azim) * np.cos(elev), np.sin(elev)], -1)
+    azim = (offsets[:, None, :, 1] - 0.5) * ifov  # (lines, 1, N*N): the same for every sample of a line
+    cos_e = np.cos(elev)
+    body = np.stack([np.sin(azim) * cos_e, np.cos(azim) * cos_e, np.sin(elev)], -1)
     return np.einsum("lij,lskj->lski", rot, body)
 
 
