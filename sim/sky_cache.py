@@ -187,6 +187,35 @@ def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edg
 
 
 @njit(cache=True, nogil=True)
+def _distinct_texels(tex, ref):
+    """The sorted distinct ids of ``tex``, each hit's row of them, and each distinct id's ``ref`` (its first
+    hit's). Neighbouring hits mostly share a texel: only the runs' heads are sorted (~3.5x fewer than the hits,
+    stably, so a texel's first hit is its first head's)."""
+    n = tex.shape[0]
+    run = np.empty(n, np.int64)  # each hit's run
+    heads = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):
+        if i == 0 or tex[i] != tex[i - 1]:
+            heads[m] = i
+            m += 1
+        run[i] = m - 1
+    order = np.argsort(tex[heads[:m]], kind="mergesort")
+    uniq, ref_u, inv = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64)
+    u = -1
+    for q in range(m):
+        h = heads[order[q]]
+        if u < 0 or tex[h] != uniq[u]:
+            u += 1
+            uniq[u], ref_u[u] = tex[h], ref[h]
+        inv[order[q]] = u
+    row = np.empty(n, np.int64)
+    for i in range(n):
+        row[i] = inv[run[i]]
+    return uniq[:u + 1], row, ref_u[:u + 1]
+
+
+@njit(cache=True, nogil=True)
 def _splitmix(x):
     x = x + np.uint64(0x9E3779B97F4A7C15)
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -449,14 +478,8 @@ class TexelGeometry:
             if len(todo):
                 new = np.unique(tex[todo])
                 store.add(new, cast(new))
-        # Neighbouring hits mostly share a texel: the unique ones of the runs' heads (~3.5x fewer to sort).
-        head = np.ones(n, bool)
-        head[1:] = tex[1:] != tex[:-1]
-        heads = np.flatnonzero(head)
-        uniq, first, inv = np.unique(tex[heads], return_index=True, return_inverse=True)
-        run = np.cumsum(head) - 1  # each hit's run
-        ref_u = ref[heads[first]]
-        return HitTexels(uniq, inv.astype(np.int64)[run], store.rows_of(ref_u), ref_u)
+        uniq, row, ref_u = _distinct_texels(tex, ref)
+        return HitTexels(uniq, row, store.rows_of(ref_u), ref_u)
 
     def rays(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """Origins and unit directions (float32, texel-major, ``rays`` per texel) of the texels' rays."""

@@ -203,20 +203,18 @@ class Tracer:
         """
         s = np.asarray(sun_dir, float).reshape(3)
         O, D, cos = self._surface_rays(points, normals, 0, sun=s / np.linalg.norm(s))
-        vis = np.zeros(len(O))
         lit = np.flatnonzero(cos > 0)
-        if len(lit) < len(O):
-            O, D = O[lit], D[lit]
-        # Closest hits for all (not any-hit first): most rays escape, for which both cost the same, and the
-        # closest hit of a blocked ray is its first layer.
         out = np.ones(len(O))
-        if len(O) and self._shadow_opaque.all():
-            unoccluded(self._embree.handle, O, D, out)
-        elif len(O):
-            walk_rays(self._embree.handle, O, D, np.arange(len(O)), out, self._shadow_opaque, self.transmittance,
+        if len(lit) and self._shadow_opaque.all():
+            sub = np.ones(len(lit))
+            unoccluded(self._embree.handle, O[lit], D[lit], sub)
+            out[lit] = sub
+        elif len(lit):
+            # Closest hits for all (not any-hit first): most rays escape, for which both cost the same, and the
+            # closest hit of a blocked ray is its first layer. The walk reads the lit rays by index.
+            walk_rays(self._embree.handle, O, D, lit, out, self._shadow_opaque, self.transmittance,
                       SHADOW_CUTOFF, max_layers, *self._maps)
-        vis[lit] = out
-        return vis
+        return np.where(cos > 0, out, 0.0)
 
     def sky_view(self, points: np.ndarray, normals: np.ndarray, n_rays: int, rng: np.random.Generator, *,
                  max_layers: int = 16) -> np.ndarray:
