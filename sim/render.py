@@ -643,16 +643,17 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
     if np.any(~np.isfinite(rng)) or np.any(rng < 0):
         raise ValueError("range_m: ranges must be finite and non-negative")
     mat = hits.material[h].astype(np.int64)
-    Ns = hits.shading_normal[h].astype(float)
-    to_viewer = -rays.dirs[h]
-    a_sun = rays.visibility * np.clip(Ns @ to_sun, 0.0, 1.0)
+    n = len(h)
+    a_sun, node, frac, phase = np.empty(n), np.empty(n, np.int64), np.empty(n), np.empty((n, 3))
+    _hit_terms(h, rays.dirs, rng, hits.shading_normal, rays.visibility, to_sun, RANGE_NODES_M, scan.path.to_sun,
+               scan.path.aerosol_asymmetry, a_sun, node, frac, phase)
     # The specular lobes only where a material has one (man-made ones: a few per cent of the hits); elsewhere
     # both terms are exactly 0, as the full arrays gave them.
     rho = table.specular_rho[mat]
     spec = np.flatnonzero(rho > 0)
     a_spec, r_spec = np.zeros(len(h)), np.zeros(len(h))
     if len(spec):
-        Nk, vk, rk = Ns[spec], to_viewer[spec], rho[spec]
+        Nk, vk, rk = hits.shading_normal[h[spec]].astype(float), -rays.dirs[h[spec]], rho[spec]
         a_spec[spec] = a_sun[spec] * ward_brdf(Nk, to_sun, vk, rk, table.specular_alpha[mat[spec]])
         r_spec[spec] = rk * atmos.sky_radiance_shape(mirror_direction(Nk, vk), to_sun, atm.sky_type)
     z = hits.texture_z[h, 0].astype(float) if scan.world.library else np.full(len(h), np.nan)
@@ -662,15 +663,41 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
     own[clipped] = np.arange(len(clipped))
     o_sun, o_sky, o_back = _clipped_rows(scan, irr, mat[clipped], z[clipped],
                                          rays.background[rays.bg_row[clipped]], rng[clipped])
-    nodes = RANGE_NODES_M
-    node = np.clip(np.searchsorted(nodes, rng, side="right"), 1, nodes.size - 1)
-    frac = np.clip((rng - nodes[node - 1]) / (nodes[node] - nodes[node - 1]), 0.0, 1.0)
     bg_m, bg_c = _background_shares(rays.background, len(table.names))
     _accumulate(h // k2, mat, textured, np.where(textured, z, 0.0), own, a_sun, rays.sky_weight,
-                1.0 - rays.sky_view, a_spec, r_spec, node, frac, scan.path.phase_weights(rays.dirs[h]),
-                rays.bg_row, bg_m, bg_c, sun, sky, back, o_sun, o_sky, o_back, e_sun, e_sky, scan.path_tau,
-                scan.background_ratio, scan.path_radiance, out)
+                1.0 - rays.sky_view, a_spec, r_spec, node, frac, phase, rays.bg_row, bg_m, bg_c, sun, sky, back,
+                o_sun, o_sky, o_back, e_sun, e_sky, scan.path_tau, scan.background_ratio, scan.path_radiance, out)
     return out / k2
+
+
+@njit(cache=True, nogil=True, inline="always", fastmath={"contract"})
+def _dot3(x0, x1, x2, y):
+    """x . y with fused multiply-adds, as OpenBLAS's dgemv forms numpy's ``(n, 3) @ (3,)`` (the same bits)."""
+    return x0 * y[0] + x1 * y[1] + x2 * y[2]
+
+
+@njit(cache=True, nogil=True)
+def _hit_terms(h, dirs, rng, normal, vis, to_sun, nodes, path_sun, g, a_sun, node, frac, phase):
+    """Per hit ray ``h[i]`` at range ``rng[i]``: the sun term (its visibility x cos(shading normal, sun), clipped
+    to [0, 1]); the range node above it (``nodes``, searched as ``np.searchsorted(side="right")``, within
+    [1, K - 1]) and the weight of that node; and the path radiance's phase weights (1 + cos^2, the aerosol's
+    Henyey-Greenstein ``sim.atmosphere._hg_phase``, 1) at the scattering angle of the view ray and the path's
+    sun (``AtmosphericPath.phase_weights``). numpy's operations in numpy's order: the same bits."""
+    k_max = nodes.shape[0] - 1
+    hg_num, hg_base, two_g = 1.0 - g * g, 1.0 + g * g, 2.0 * g
+    for i in range(h.shape[0]):
+        r = h[i]
+        c = _dot3(np.float64(normal[r, 0]), np.float64(normal[r, 1]), np.float64(normal[r, 2]), to_sun)
+        a_sun[i] = vis[i] * min(max(c, 0.0), 1.0)
+        k = min(max(np.searchsorted(nodes, rng[i], side="right"), 1), k_max)
+        node[i] = k
+        frac[i] = min(max((rng[i] - nodes[k - 1]) / (nodes[k] - nodes[k - 1]), 0.0), 1.0)
+        dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+        c = _dot3(dx / ln, dy / ln, dz / ln, path_sun)
+        phase[i, 0] = 1.0 + c * c
+        phase[i, 1] = hg_num / (hg_base - two_g * c) ** 1.5
+        phase[i, 2] = 1.0
 
 
 def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat, range_m):
