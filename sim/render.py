@@ -58,6 +58,7 @@ from __future__ import annotations
 import hashlib
 import pickle
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -298,35 +299,48 @@ def _scan(ctx: RenderContext) -> _Scan:
     world = _cached("world", ctx.world, ctx.world.build)
 
     def make():
-        inst = ctx.instrument
-        if ctx.spectral_response is None:
-            m = band_matrix(MODEL_WAVELENGTH_NM, inst.band_center_nm, inst.band_fwhm_nm)
-        else:
-            table_nm, table = ctx.spectral_response
-            m = band_matrix(MODEL_WAVELENGTH_NM, response=tabulated_response(table_nm, table, MODEL_WAVELENGTH_NM))
-        # The Gaussians' far tails underflow to subnormal numbers, whose arithmetic is ~100x slower; they weigh
-        # nothing (< 1e-200 of a band), so they are zero here.
-        m = np.where(m < 1e-200, 0.0, m)
-        # SPA for every line of the scan at once (the same call in every worker, so the same bits).
-        times = np.asarray(ctx.times_utc).astype("datetime64[ns]")
-        atm = ctx.atmosphere
-        sp = solar_position_at_site(times, ctx.site, pressure_hpa=atm.pressure_hpa, temperature_c=atm.temperature_c)
-        zen = np.asarray(sp.zenith_deg, float)
-        to_sun = sun_direction_scene(zen, np.asarray(sp.azimuth_deg, float), ctx.site)
-        # The path terms barely change over one scan: build them once, at the middle open-shutter line.
-        open_ = np.flatnonzero(~np.asarray(ctx.shutter_closed, bool))
-        mid = int(open_[len(open_) // 2]) if len(open_) else ctx.lines // 2
-        day = times[mid].astype("datetime64[D]")
-        doy = int((day - day.astype("datetime64[Y]")).astype(int)) + 1
-        irr = atmos.solar_irradiance(atm, float(zen[mid]), doy)
-        path = atmos.AtmosphericPath.build(atm, irr, to_sun[mid])
-        basis, z_range = _reflectance_basis(world)
-        tau, lu = _path_tables(path, irr, basis, m)
-        ratio = _background_ratio(tau, len(world.materials.names))
-        return _Scan(world, m, path, doy, zen, to_sun, pose_rotations(ctx.poses), basis, z_range, tau, lu, ratio,
-                     None if ctx.sky_bake is None else _texel_store(world, ctx))
+        # The site's texels are read from disk on a thread of their own while the path tables are made (a
+        # threaded render's other threads wait for this scan).
+        with ThreadPoolExecutor(1) as pool:
+            loading = None
+            if ctx.sky_bake is not None:
+                geo, key = _texel_geometry(world, ctx)
+                loading = pool.submit(TexelStore, key, ctx.sky_bake.rays, ctx.sky_bake.directory)
+            parts = _scan_parts(ctx, world)
+            return _Scan(world, *parts, None if loading is None else (geo, loading.result()))
 
     return _cached("scan", ctx, make)
+
+
+def _scan_parts(ctx: RenderContext, world: BuiltWorld) -> tuple:
+    """``_Scan``'s fields from ``bands`` to ``background_ratio``: the band responses, the sun of every line and
+    the hour's path tables."""
+    inst = ctx.instrument
+    if ctx.spectral_response is None:
+        m = band_matrix(MODEL_WAVELENGTH_NM, inst.band_center_nm, inst.band_fwhm_nm)
+    else:
+        table_nm, table = ctx.spectral_response
+        m = band_matrix(MODEL_WAVELENGTH_NM, response=tabulated_response(table_nm, table, MODEL_WAVELENGTH_NM))
+    # The Gaussians' far tails underflow to subnormal numbers, whose arithmetic is ~100x slower; they weigh
+    # nothing (< 1e-200 of a band), so they are zero here.
+    m = np.where(m < 1e-200, 0.0, m)
+    # SPA for every line of the scan at once (the same call in every worker, so the same bits).
+    times = np.asarray(ctx.times_utc).astype("datetime64[ns]")
+    atm = ctx.atmosphere
+    sp = solar_position_at_site(times, ctx.site, pressure_hpa=atm.pressure_hpa, temperature_c=atm.temperature_c)
+    zen = np.asarray(sp.zenith_deg, float)
+    to_sun = sun_direction_scene(zen, np.asarray(sp.azimuth_deg, float), ctx.site)
+    # The path terms barely change over one scan: build them once, at the middle open-shutter line.
+    open_ = np.flatnonzero(~np.asarray(ctx.shutter_closed, bool))
+    mid = int(open_[len(open_) // 2]) if len(open_) else ctx.lines // 2
+    day = times[mid].astype("datetime64[D]")
+    doy = int((day - day.astype("datetime64[Y]")).astype(int)) + 1
+    irr = atmos.solar_irradiance(atm, float(zen[mid]), doy)
+    path = atmos.AtmosphericPath.build(atm, irr, to_sun[mid])
+    basis, z_range = _reflectance_basis(world)
+    tau, lu = _path_tables(path, irr, basis, m)
+    ratio = _background_ratio(tau, len(world.materials.names))
+    return m, path, doy, zen, to_sun, pose_rotations(ctx.poses), basis, z_range, tau, lu, ratio
 
 
 # --- one line ----------------------------------------------------------------------------------------------------
@@ -383,9 +397,10 @@ def _trace_line(scan: _Scan, ctx: RenderContext, line: int) -> _LineRays:
     return _LineRays(dirs, hits, h, vis, sky.mean(axis=1), weight, bg_mat, np.arange(len(h)), light)
 
 
-def _texel_store(world: BuiltWorld, ctx: RenderContext):
-    """The texel geometry of the context's scene and bake settings, and this hour's store of their texels (what
-    the site's cache holds as this process first meets the hour, and what it casts)."""
+def _texel_geometry(world: BuiltWorld, ctx: RenderContext):
+    """The texel geometry of the context's scene and bake settings, and the key of the site's cache of their
+    texels (``_Scan.texels`` pairs it with this hour's store: what the cache holds as this process first meets
+    the hour, and what it casts)."""
     bake, tracer = ctx.sky_bake, world.tracer
     assert bake is not None
     if not hasattr(tracer, "scene") or not hasattr(tracer, "first_materials"):
@@ -395,8 +410,7 @@ def _texel_store(world: BuiltWorld, ctx: RenderContext):
     def make():
         return TexelGeometry(tracer.scene, texel_rad, bake), scene_key(tracer.scene, texel_rad, bake)
 
-    geo, key = _cached("texels", (ctx.world, texel_rad, bake), make)
-    return geo, TexelStore(key, bake.rays, bake.directory)
+    return _cached("texels", (ctx.world, texel_rad, bake), make)
 
 
 def _baked_background(scan: _Scan, ctx: RenderContext, hits, h, dirs, line: int):
