@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 import pvlib
 from scipy.optimize import brentq
 
@@ -239,6 +240,34 @@ def sky_radiance_shape(directions, to_sun, sky_type: int = 12) -> np.ndarray:
     cos_z = d[..., 2]
     rel = _cie_relative(cos_z, d @ s, np.radians(min(sun_zenith, 90.0)), sky_type)
     return np.where(cos_z > 0, rel / norm, 0.0)
+
+
+def sky_shape_constants(to_sun, sky_type: int = 12) -> np.ndarray:
+    """``(a, b, c, d, e, sun zenith [rad], hemisphere integral)``: what ``sky_shape_at`` needs of a sun and a CIE
+    sky type, as ``sky_radiance_shape`` takes them."""
+    s = np.asarray(to_sun, float)
+    s = s / np.linalg.norm(s)
+    sun_zenith = float(np.degrees(np.arccos(np.clip(s[2], -1.0, 1.0))))
+    if sky_type not in CIE_SKY_TYPES:
+        raise ValueError(f"sky_type: {sky_type} is not a CIE general sky type (1-15)")
+    norm = _cie_hemisphere_integral(round(min(sun_zenith, 90.0), 3), sky_type)
+    return np.array([*CIE_SKY_TYPES[sky_type], np.radians(min(sun_zenith, 90.0)), norm])
+
+
+@njit(cache=True, nogil=True)
+def sky_shape_at(dx, dy, dz, sun, k):
+    """``sky_radiance_shape`` of one unit direction (scalar, for compiled loops): ``sun`` the unit vector to the
+    sun, ``k`` its ``sky_shape_constants``. The same formula (``_cie_relative`` over the hemisphere integral)."""
+    if not dz > 0:
+        return 0.0
+    a, b, c, d, e, zs, norm = k[0], k[1], k[2], k[3], k[4], k[5], k[6]
+    cos_chi = dx * sun[0] + dy * sun[1] + dz * sun[2]
+    chi = np.arccos(min(max(cos_chi, -1.0), 1.0))
+    grad = 1.0 + a * np.exp(b / max(dz, 1e-6))
+    ind = 1.0 + c * (np.exp(d * chi) - np.exp(d * np.pi / 2)) + e * cos_chi ** 2
+    ind_z = 1.0 + c * (np.exp(d * zs) - np.exp(d * np.pi / 2)) + e * np.cos(zs) ** 2
+    grad_z = 1.0 + a * np.exp(b)
+    return ind * grad / (ind_z * grad_z) / norm
 
 
 def sky_radiance(directions, to_sun, E_diffuse, sky_type: int = 12) -> np.ndarray:

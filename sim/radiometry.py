@@ -24,6 +24,7 @@ on the grid.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 MODEL_WAVELENGTH_NM = 352.5 + 5.0 * np.arange(150)
 
@@ -73,6 +74,21 @@ def ward_brdf(normal, to_light, to_viewer, rho_s, alpha) -> np.ndarray:
     a2 = np.where(ok, alpha, 1.0) ** 2
     f = rho_s * np.exp(-tan2 / a2) / (4.0 * np.pi * a2 * np.sqrt(np.where(ok, cos_i * cos_o, 1.0)))
     return np.where(ok, f, 0.0)
+
+
+@njit(cache=True, nogil=True)
+def ward_lobe(n, li, vo, rho_s, alpha):
+    """``ward_brdf`` of one unit normal, unit light and unit viewer direction (scalar, for compiled loops)."""
+    cos_i = n[0] * li[0] + n[1] * li[1] + n[2] * li[2]
+    cos_o = n[0] * vo[0] + n[1] * vo[1] + n[2] * vo[2]
+    if not (cos_i > 0 and cos_o > 0 and alpha > 0 and rho_s > 0):
+        return 0.0
+    hx, hy, hz = li[0] + vo[0] + 1e-300, li[1] + vo[1] + 1e-300, li[2] + vo[2] + 1e-300
+    ln = np.sqrt(hx * hx + hy * hy + hz * hz)
+    cos_d = min(max(n[0] * (hx / ln) + n[1] * (hy / ln) + n[2] * (hz / ln), 1e-12), 1.0)
+    tan2 = (1.0 - cos_d ** 2) / cos_d ** 2
+    a2 = alpha ** 2
+    return rho_s * np.exp(-tan2 / a2) / (4.0 * np.pi * a2 * np.sqrt(cos_i * cos_o))
 
 
 def mirror_direction(normal, to_viewer) -> np.ndarray:

@@ -70,7 +70,7 @@ from sim import atmosphere as atmos
 from sim.instrument import Instrument
 from sim.materials import MATERIALS, Material, MaterialTable, family_curve, material_table
 from sim.pose import Mount, Pose
-from sim.radiometry import MODEL_WAVELENGTH_NM, band_matrix, mirror_direction, tabulated_response, ward_brdf
+from sim.radiometry import MODEL_WAVELENGTH_NM, band_matrix, tabulated_response, ward_lobe
 from sim.sensor import (STREAM_SKY, STREAM_SUBPIXEL, SensorEffects, apply_psf, dark_lines, line_noise, line_rng,
                         pixel_directions, pose_rotations, to_counts)
 from sim.site import Site
@@ -644,15 +644,11 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
     table, atm = scan.world.materials, ctx.atmosphere
     irr, (sun, sky, back, e_sun, e_sky) = rays.light
     to_sun = scan.to_sun[line]
-    samples, nb = ctx.instrument.pixels_per_line, scan.bands.shape[0]
+    samples = ctx.instrument.pixels_per_line
     k2 = ctx.oversampling ** 2
     hits, h = rays.hits, rays.h
-    out = np.zeros((samples, nb))
-    miss = np.flatnonzero(~hits.hit)
-    shape = atmos.sky_radiance_shape(rays.dirs[miss], to_sun, atm.sky_type)
-    out += np.bincount(miss // k2, weights=shape, minlength=samples)[:, None] * e_sky[None, :]
-    if not len(h):
-        return out / k2
+    sun_unit = to_sun / np.linalg.norm(to_sun)
+    sky_k = atmos.sky_shape_constants(to_sun, atm.sky_type)
     rng = np.asarray(hits.t, float)[h]
     if np.any(~np.isfinite(rng)) or np.any(rng < 0):
         raise ValueError("range_m: ranges must be finite and non-negative")
@@ -665,11 +661,12 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
     # both terms are exactly 0, as the full arrays gave them.
     rho = table.specular_rho[mat]
     spec = np.flatnonzero(rho > 0)
-    a_spec, r_spec = np.zeros(len(h)), np.zeros(len(h))
-    if len(spec):
-        Nk, vk, rk = hits.shading_normal[h[spec]].astype(float), -rays.dirs[h[spec]], rho[spec]
-        a_spec[spec] = a_sun[spec] * ward_brdf(Nk, to_sun, vk, rk, table.specular_alpha[mat[spec]])
-        r_spec[spec] = rk * atmos.sky_radiance_shape(mirror_direction(Nk, vk), to_sun, atm.sky_type)
+    a_spec, r_spec, sky_sum = np.zeros(n), np.zeros(n), np.zeros(samples)
+    _sky_terms(rays.dirs, np.flatnonzero(~hits.hit), k2, h, spec, hits.shading_normal, rho[spec],
+               table.specular_alpha[mat[spec]], sun_unit, sky_k, a_sun, sky_sum, a_spec, r_spec)
+    out = sky_sum[:, None] * e_sky[None, :]
+    if not n:
+        return out / k2
     z = hits.texture_z[h, 0].astype(float) if scan.world.library else np.full(len(h), np.nan)
     textured = np.isfinite(z)
     clipped = np.flatnonzero(textured & ((z < scan.z_range[mat, 0]) | (z > scan.z_range[mat, 1])))
@@ -682,6 +679,31 @@ def _shade(scan: _Scan, ctx: RenderContext, line: int, rays: _LineRays) -> np.nd
                 1.0 - rays.sky_view, a_spec, r_spec, node, frac, phase, rays.bg_row, bg_m, bg_c, sun, sky, back,
                 o_sun, o_sky, o_back, e_sun, e_sky, scan.path_tau, scan.background_ratio, scan.path_radiance, out)
     return out / k2
+
+
+@njit(cache=True, nogil=True)
+def _sky_terms(dirs, miss, k2, h, spec, normal, rho, alpha, sun, sky_k, a_sun, sky_sum, a_spec, r_spec):
+    """The sky seen by the rays that miss, summed per pixel into ``sky_sum`` (``sim.atmosphere.sky_shape_at``
+    of each), and for the specular hits ``h[spec]``: the sun's Ward lobe times ``a_sun`` into ``a_spec``
+    (``sim.radiometry.ward_lobe``) and ``rho`` times the sky shape in the mirror direction into ``r_spec``
+    (``sim.radiometry.mirror_direction``): ``ward_brdf`` and ``sky_radiance_shape`` ray by ray."""
+    for q in range(miss.shape[0]):
+        r = miss[q]
+        sky_sum[r // k2] += atmos.sky_shape_at(dirs[r, 0], dirs[r, 1], dirs[r, 2], sun, sky_k)
+    nv, vv = np.empty(3), np.empty(3)
+    for q in range(spec.shape[0]):
+        i = spec[q]
+        r = h[i]
+        nx, ny, nz = np.float64(normal[r, 0]), np.float64(normal[r, 1]), np.float64(normal[r, 2])
+        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+        vx, vy, vz = -dirs[r, 0], -dirs[r, 1], -dirs[r, 2]
+        lv = np.sqrt(vx * vx + vy * vy + vz * vz)
+        nv[0], nv[1], nv[2] = nx / ln, ny / ln, nz / ln
+        vv[0], vv[1], vv[2] = vx / lv, vy / lv, vz / lv
+        a_spec[i] = a_sun[i] * ward_lobe(nv, sun, vv, rho[q], alpha[q])
+        c2 = 2.0 * (nv[0] * vv[0] + nv[1] * vv[1] + nv[2] * vv[2])
+        r_spec[i] = rho[q] * atmos.sky_shape_at(c2 * nv[0] - vv[0], c2 * nv[1] - vv[1], c2 * nv[2] - vv[2], sun,
+                                                sky_k)
 
 
 @njit(cache=True, nogil=True, inline="always", fastmath={"contract"})

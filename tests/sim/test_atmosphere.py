@@ -152,3 +152,19 @@ def test_bad_weather_values_name_the_field():
         Atmosphere(990.0, 20.0, 140.0)
     with pytest.raises(ValueError, match="pressure_hpa"):
         Atmosphere(float("nan"), 20.0, 40.0)
+
+
+@pytest.mark.parametrize("sky_type", [1, 5, 8, 12, 15])
+def test_the_compiled_sky_shape_is_sky_radiance_shape_ray_by_ray(sky_type):
+    from sim.atmosphere import sky_radiance_shape, sky_shape_at, sky_shape_constants
+
+    rng = np.random.default_rng(sky_type)
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)             # both hemispheres: zero below the horizon
+    for sun in ([0.3, -0.5, 0.8], [0.9, 0.1, 0.05], [0.0, 0.0, 1.0]):
+        s = np.asarray(sun) / np.linalg.norm(sun)
+        want = sky_radiance_shape(d, s, sky_type)
+        k = sky_shape_constants(s, sky_type)
+        got = np.array([sky_shape_at(x, y, z, s, k) for x, y, z in d])
+        assert (want == 0).sum() > 100
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)

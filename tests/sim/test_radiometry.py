@@ -138,3 +138,17 @@ def test_tabulated_response_matches_the_gaussian_it_tabulates():
     np.testing.assert_allclose(m_tab, m_gauss, atol=2e-3)
     with pytest.raises(ValueError, match="overlap"):
         band_matrix(WL, response=np.zeros((1, WL.size)))
+
+
+def test_the_compiled_ward_lobe_is_ward_brdf_ray_by_ray():
+    from sim.radiometry import ward_lobe
+
+    rng = np.random.default_rng(7)
+    unit = lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True)  # noqa: E731
+    n, li, vo = (unit(rng.normal(size=(400, 3)) + [0, 0, 1.5]) for _ in range(3))
+    rho, alpha = rng.uniform(0.0, 0.3, 400), rng.uniform(0.0, 0.4, 400)
+    want = ward_brdf(n, li, vo, rho, alpha)
+    got = np.array([ward_lobe(n[i], li[i], vo[i], rho[i], alpha[i]) for i in range(400)])
+    assert (want > 0).sum() > 100 and (want == 0).sum() > 20      # lit lobes and ones below the surface
+    # Far in a narrow lobe's tail (f ~ 1e-30) exp(-tan^2 / alpha^2) turns an ulp of its argument into ~1e-12.
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=0)
