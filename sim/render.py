@@ -58,6 +58,7 @@ from __future__ import annotations
 import hashlib
 import pickle
 import threading
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -204,7 +205,21 @@ _CACHE_LOCK = threading.RLock()
 
 
 def _digest(obj) -> str:
+    if isinstance(obj, RenderContext):
+        return _context_digest(obj)
     return hashlib.sha256(pickle.dumps(obj, protocol=5)).hexdigest()
+
+
+#: Each context's digest, by identity: pickling one (its 1700 poses, its scene config) took ~3 ms with the GIL
+#: held, for every chunk of every thread. A context is frozen; its arrays are not to be changed in place.
+_CONTEXT_DIGESTS: "weakref.WeakKeyDictionary[RenderContext, str]" = weakref.WeakKeyDictionary()
+
+
+def _context_digest(ctx: RenderContext) -> str:
+    d = _CONTEXT_DIGESTS.get(ctx)
+    if d is None:
+        d = _CONTEXT_DIGESTS[ctx] = hashlib.sha256(pickle.dumps(ctx, protocol=5)).hexdigest()
+    return d
 
 
 def _cached(kind: str, key_obj, make):
@@ -296,9 +311,8 @@ def _background_ratio(tau: np.ndarray, nm: int) -> np.ndarray:
 
 
 def _scan(ctx: RenderContext) -> _Scan:
-    world = _cached("world", ctx.world, ctx.world.build)
-
     def make():
+        world = _cached("world", ctx.world, ctx.world.build)
         # The site's texels are read from disk on a thread of their own while the path tables are made (a
         # threaded render's other threads wait for this scan).
         with ThreadPoolExecutor(1) as pool:
