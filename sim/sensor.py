@@ -227,13 +227,14 @@ def correlated_noise(shape, covariance: np.ndarray, rng: np.random.Generator) ->
     return _rotated_noise(shape, principal_components(covariance), rng)
 
 
-def _rotated_noise(shape, pcs_of_covariance, rng: np.random.Generator) -> np.ndarray:
+def _rotated_noise(shape, pcs_of_covariance, rng: np.random.Generator, out: np.ndarray | None = None) -> np.ndarray:
     w, v = pcs_of_covariance
     shape = tuple(shape)
     if shape[-1] != len(w):
         raise ValueError(f"shape: last axis {shape[-1]} is not the covariance's {len(w)} bands")
-    pcs = rng.standard_normal(shape) * np.sqrt(w)
-    return pcs @ v.T
+    pcs = rng.standard_normal(shape)
+    pcs *= np.sqrt(w)
+    return np.matmul(pcs, v.T, out=out)
 
 
 def covariance_from_dark(dark) -> np.ndarray:
@@ -265,8 +266,11 @@ def line_noise(line_indices, samples: int, covariance: np.ndarray, seed: int) ->
     """Correlated noise ``(len(line_indices), samples, bands)`` drawn line by line from ``line_rng``."""
     bands = np.shape(covariance)[0]
     pcs = principal_components(covariance)  # once for all lines: the same rotation as correlated_noise's
-    return np.stack([_rotated_noise((samples, bands), pcs, line_rng(seed, STREAM_NOISE, i))
-                     for i in np.atleast_1d(line_indices)]).reshape(-1, samples, bands)
+    lines = np.atleast_1d(line_indices)
+    out = np.empty((len(lines), samples, bands))
+    for k, i in enumerate(lines):  # each line's noise straight into its row (no list of them to stack)
+        _rotated_noise((samples, bands), pcs, line_rng(seed, STREAM_NOISE, i), out=out[k])
+    return out
 
 
 # --- electronics -----------------------------------------------------------------------------------------------
