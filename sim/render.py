@@ -926,8 +926,8 @@ def counts_lines(context: RenderContext, radiance, lo: int, hi: int, first_line:
             continue
         if halo:
             b0, b1 = max(a0 - halo, 0), min(a1 + halo, context.lines)
-            blurred = apply_psf(np.asarray(radiance[b0 - first_line:b1 - first_line], np.float64),
-                                inst.psf_sigma_x_px, inst.psf_sigma_y_px, fx.psf_size)
+            blurred = apply_psf(np.asarray(radiance[b0 - first_line:b1 - first_line]),
+                                inst.psf_sigma_x_px, inst.psf_sigma_y_px, fx.psf_size, dtype=np.float64)
             block[a0 - lo : a1 - lo] = blurred[a0 - b0 : a1 - b0]
         else:
             block[a0 - lo : a1 - lo] = radiance[a0 - first_line:a1 - first_line]

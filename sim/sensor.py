@@ -145,18 +145,20 @@ def psf_kernel(sigma_x_px: float, sigma_y_px: float, size: int = 7) -> np.ndarra
     return np.outer(_gauss_1d(sigma_y_px, size), _gauss_1d(sigma_x_px, size))
 
 
-def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int = 7) -> np.ndarray:
+def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int = 7, dtype=None) -> np.ndarray:
     """Blur each band of ``cube`` ``(lines, samples, bands)`` by the normalised ``psf_kernel``.
 
     The kernel is separable, so it is applied as two 1-D passes (lines, then
     samples). Edges are mirrored (``scipy.ndimage`` mode ``"reflect"``,
     ``d c b a | a b c d``): no light is lost or invented at the image border,
     so a flat field stays flat and keeps its mean. A zero sigma leaves that
-    axis unblurred. Returns the input's floating dtype.
+    axis unblurred. The passes sum in float64; the result has ``dtype`` (default: the input's floating
+    dtype). A float32 cube is read as it is, each value widened as a float64 copy of it would hold it.
     """
     cube = np.asarray(cube)
-    dtype = cube.dtype if np.issubdtype(cube.dtype, np.floating) else np.float64
-    out = cube.astype(np.float64, copy=False)  # the passes write new arrays: the input is never changed
+    if dtype is None:
+        dtype = cube.dtype if np.issubdtype(cube.dtype, np.floating) else np.float64
+    out = cube if cube.dtype == np.float32 else cube.astype(np.float64, copy=False)  # the input is never changed
     for axis, sigma in ((0, sigma_y_px), (1, sigma_x_px)):
         if sigma > 0:
             k = _gauss_1d(sigma, size)
@@ -164,8 +166,8 @@ def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int 
             if out.ndim == 3 and np.array_equal(k, k[::-1]):
                 out = _symmetric_pass(np.ascontiguousarray(out), k, axis, np.empty(out.shape))
             else:
-                out = ndimage.correlate1d(out, k, axis=axis, mode="reflect")
-    return out.astype(dtype, copy=False)
+                out = ndimage.correlate1d(out.astype(np.float64, copy=False), k, axis=axis, mode="reflect")
+    return out.astype(dtype, copy=out is cube)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -181,7 +183,8 @@ def _symmetric_pass(x, w, axis, out):
     """``scipy.ndimage.correlate1d(x, w, axis, mode="reflect")`` of a cube ``(lines, samples, bands)`` along axis
     0 or 1, for a symmetric odd ``w``: the same sums in the same order as scipy's symmetric-filter loop
     (centre tap, then the pairs from the outermost in), so the same bits, about 3 x faster (the bands stay
-    contiguous instead of going through a line buffer)."""
+    contiguous instead of going through a line buffer). A float32 ``x`` is widened value by value, as a
+    float64 copy of it would be."""
     lines, samples, bands = x.shape
     h = w.shape[0] // 2
     n = lines if axis == 0 else samples
@@ -189,15 +192,15 @@ def _symmetric_pass(x, w, axis, out):
         for j in range(samples):
             c = i if axis == 0 else j
             for b in range(bands):
-                out[i, j, b] = x[i, j, b] * w[h]
+                out[i, j, b] = np.float64(x[i, j, b]) * w[h]
             for jj in range(-h, 0):
                 lo, hi, wj = _reflected(c + jj, n), _reflected(c - jj, n), w[h + jj]
                 if axis == 0:
                     for b in range(bands):
-                        out[i, j, b] += (x[lo, j, b] + x[hi, j, b]) * wj
+                        out[i, j, b] += (np.float64(x[lo, j, b]) + np.float64(x[hi, j, b])) * wj
                 else:
                     for b in range(bands):
-                        out[i, j, b] += (x[i, lo, b] + x[i, hi, b]) * wj
+                        out[i, j, b] += (np.float64(x[i, lo, b]) + np.float64(x[i, hi, b])) * wj
     return out
 
 
