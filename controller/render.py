@@ -263,8 +263,11 @@ def _threaded(ctx: RenderContext, chunks, blocks, files, workers: int, log) -> t
     for c, idx in enumerate(chunks):
         owner[idx] = c
 
+    def store(line, arrays):
+        _store_lines(files, line, arrays)
+
     def render(idx):
-        _store_lines(files, idx, render_lines(ctx, idx))
+        render_lines(ctx, idx, sink=store)
 
     def counts(lo, hi, *_rendered):
         return _store_counts(files, lo, counts_lines(ctx, files["radiance"], lo, hi))

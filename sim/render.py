@@ -849,7 +849,7 @@ def _render_line(scan: _Scan, ctx: RenderContext, line: int, lit: bool) -> dict[
     return out
 
 
-def render_lines(context: RenderContext, line_indices) -> dict[str, np.ndarray]:
+def render_lines(context: RenderContext, line_indices, sink=None) -> dict[str, np.ndarray] | None:
     """Radiance ``(n, samples, bands)`` float32 [W m-2 sr-1 um-1] and truth images ``(n, samples)`` of these lines.
 
     Truth images (``TRUTH_IMAGES``): ``material`` and ``object`` (the index
@@ -860,7 +860,9 @@ def render_lines(context: RenderContext, line_indices) -> dict[str, np.ndarray]:
     ``range_m`` (mean range; NaN where nothing was hit). Shutter-closed lines
     see no scene: the fill values, and zero radiance but within the PSF's reach of an open line
     (``scene_lines``). Each line depends only on
-    the context and its own index, so any chunking gives the same bits.
+    the context and its own index, so any chunking gives the same bits. With ``sink``, each line's arrays
+    (``radiance`` ``(samples, bands)`` and the truth images ``(samples,)``) go to ``sink(line, arrays)`` as the
+    line is made, and nothing is returned.
     """
     idx = [int(i) for i in np.atleast_1d(line_indices)]
     bad = [i for i in idx if not 0 <= i < context.lines]
@@ -868,9 +870,16 @@ def render_lines(context: RenderContext, line_indices) -> dict[str, np.ndarray]:
         raise ValueError(f"line_indices: line {bad[0]} outside the record's {context.lines} lines")
     lit = scene_lines(context)
     scan = _scan(context) if lit[idx].any() else None
-    rows = [_render_line(scan, context, i, bool(lit[i])) for i in idx]
+    if sink is not None:  # each line handed on as it is made: no chunk of them to stack and copy again
+        for i in idx:
+            sink(i, _render_line(scan, context, i, bool(lit[i])))
+        rows = []
+    else:
+        rows = [_render_line(scan, context, i, bool(lit[i])) for i in idx]
     if scan is not None and scan.texels is not None:
         scan.texels[1].flush()  # this call's new texels, one shard for the next hour
+    if sink is not None:
+        return None
     keys = ["radiance", *TRUTH_IMAGES]
     if not rows:
         inst = context.instrument
