@@ -231,15 +231,12 @@ def sky_radiance_shape(directions, to_sun, sky_type: int = 12) -> np.ndarray:
     A uniform sky (type 5) gives 1/pi.
     """
     d = np.asarray(directions, float)
+    k = sky_shape_constants(to_sun, sky_type)
     s = np.asarray(to_sun, float)
     s = s / np.linalg.norm(s)
-    sun_zenith = float(np.degrees(np.arccos(np.clip(s[2], -1.0, 1.0))))
-    if sky_type not in CIE_SKY_TYPES:
-        raise ValueError(f"sky_type: {sky_type} is not a CIE general sky type (1-15)")
-    norm = _cie_hemisphere_integral(round(min(sun_zenith, 90.0), 3), sky_type)
     cos_z = d[..., 2]
-    rel = _cie_relative(cos_z, d @ s, np.radians(min(sun_zenith, 90.0)), sky_type)
-    return np.where(cos_z > 0, rel / norm, 0.0)
+    rel = _cie_relative(cos_z, d @ s, k[5], sky_type)
+    return np.where(cos_z > 0, rel / k[6], 0.0)
 
 
 def sky_shape_constants(to_sun, sky_type: int = 12) -> np.ndarray:
