@@ -17,7 +17,7 @@ themselves; with ``--scheduler`` the results come back to this process, which
 writes them. Local threads, not processes: on this project's 2-core machines a
 process per worker paid 2-3 s to start and import, built its own world and
 sky cache, and ran no faster per line (the two cores slow each other by ~30 %
-whatever shares them); the hour's second render went from 18-20 s to 11-15 s.
+whatever shares them); a MicroScene hour's second render went from 18-20 s to 9.5-13 s.
 Everything is written into
 ``sim/.partial`` first and moved into place at the end, so a failed render
 leaves no half twin.
@@ -183,11 +183,6 @@ def _flush(a) -> None:
         a = a.base
     if a is not None:
         a.flush()
-
-
-def _outputs(out: Path, names=("radiance", *TRUTH_IMAGES)) -> dict[str, np.ndarray]:
-    """The twin's files ``names`` in ``out`` (made by ``render_to``), memory-mapped for writing."""
-    return {k: envi.open_cube(out / f"{k}.hdr", mode="r+") for k in names}
 
 
 def _store_lines(files: dict[str, np.ndarray], idx, part: dict[str, np.ndarray]) -> None:
