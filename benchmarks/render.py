@@ -85,7 +85,8 @@ def full_context(start_utc=START_UTC, sky_bake: SkyBake | None = None) -> Render
     return RenderContext(instrument=inst, site=site, mount=mount, poses=tuple(mount_pose(a, mount) for a in angles),
                          times_utc=times, shutter_closed=closed,
                          atmosphere=Atmosphere(pressure_hpa=1013.25, temperature_c=22.0, relative_humidity_pct=60.0),
-                         world=SceneWorld(load(config_path("scenes", "microscene.toml"), SceneConfig)),
+                         world=SceneWorld(load(config_path("scenes", "microscene.toml"), SceneConfig),
+                                          cache_dir=None if sky_bake is None else sky_bake.directory),
                          sky_bake=sky_bake)
 
 
@@ -253,6 +254,8 @@ def main():
         texels, shards, cache_mb = cached_texels(cache)
         second_fig = ours(1, cache)
         _, shards_after, _ = cached_texels(cache)
+    # The site folder is gone: what follows builds its scan in this process, with nothing kept on disk.
+    ctx = replace(ctx, sky_bake=replace(ctx.sky_bake, directory=None), world=replace(ctx.world, cache_dir=None))
     rays, rays_uncached, hit_frac = traced_rays(ctx, texels)
     open_ = np.flatnonzero(~ctx.shutter_closed)
     block = MITSUBA_LINES // 4

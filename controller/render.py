@@ -117,6 +117,11 @@ def site_cache_dir(record: Path) -> Path:
     return Path(record).parent / "cache"
 
 
+def _cache_dir(bake: SkyBake | None) -> str | None:
+    """The site's cache folder, where the built scene is kept too, when the render uses the sky cache."""
+    return None if bake is None else bake.directory
+
+
 def build_context(rec: Record, *, seed: int | None = None, world=None, effects: SensorEffects | None = None,
                   sky_rays: int = 16, sky_bake: SkyBake | None = None) -> RenderContext:
     """The model's render context for a record: its poses, times, shutter, weather; the measured dark lines'
@@ -144,7 +149,8 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
     if seed is None:
         seed = int(rec.manifest["start"].get("seed", 0))
     return RenderContext(instrument=inst, site=site, mount=mount, poses=poses, times_utc=times, shutter_closed=closed,
-                         atmosphere=atm, world=world or SceneWorld(scene_config(rec)), seed=seed,
+                         atmosphere=atm, world=world or SceneWorld(scene_config(rec), cache_dir=_cache_dir(sky_bake)),
+                         seed=seed,
                          effects=effects or SensorEffects(noise_source="dark"), sky_rays=sky_rays,
                          bias_counts=bias, noise_covariance_counts2=cov, sky_bake=sky_bake)
 

@@ -61,6 +61,7 @@ import threading
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -109,10 +110,17 @@ class SceneWorld:
     scene: Any  #: sim.scene.config.SceneConfig
     seed: int = 0
     include_truth_only: bool = False
+    #: The site's cache folder, where the built scene is kept for later hours (``sim.scene.store``); None:
+    #: built every time.
+    cache_dir: str | None = None
 
     def _scene(self):
         from sim.scene.build import build_scene
+        from sim.scene.store import cached_scene
 
+        if self.cache_dir is not None:
+            return cached_scene(Path(self.cache_dir), self.scene, seed=self.seed,
+                                include_truth_only=self.include_truth_only)
         return build_scene(self.scene, include_truth_only=self.include_truth_only, seed=self.seed)
 
     def names(self) -> dict[str, list[str]]:
