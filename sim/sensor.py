@@ -221,23 +221,31 @@ def principal_components(covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def correlated_noise(shape, covariance: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Zero-mean noise of ``shape`` (last axis = bands) with the band ``covariance``, as in thesis sec. 3.2.7.
 
-    The covariance is rotated to its principal components (sorted by
-    decreasing variance, as ENVI's forward PC rotation sorts them);
-    uncorrelated normals are scaled by the component standard deviations in
-    that order and rotated back (inverse PC rotation). Units are the
+    The covariance is rotated to its principal components (``principal_components``); uncorrelated normals
+    are scaled by the component standard deviations and rotated back (inverse PC rotation). Units are the
     covariance's (counts^2 gives counts).
+
+    The normals are drawn in band space and turned into the components by the same rotation (iid normals
+    stay iid under it), so the whole is one product with the covariance's symmetric square root
+    ``noise_root``. That root does not depend on which eigenvectors LAPACK picks where eigenvalues repeat (a
+    board model's do) nor on their signs: the same seed gives the same noise on every machine (with the
+    eigenvectors themselves, OpenBLAS's Haswell and SkylakeX kernels gave two different realisations).
     """
-    return _rotated_noise(shape, principal_components(covariance), rng)
+    return _rotated_noise(shape, noise_root(covariance), rng)
 
 
-def _rotated_noise(shape, pcs_of_covariance, rng: np.random.Generator, out: np.ndarray | None = None) -> np.ndarray:
-    w, v = pcs_of_covariance
+def noise_root(covariance: np.ndarray) -> np.ndarray:
+    """The symmetric square root ``V diag(sqrt(w)) V^T`` of a band covariance (``principal_components``): unique,
+    whatever eigenvectors span a repeated eigenvalue."""
+    w, v = principal_components(covariance)
+    return (v * np.sqrt(w)) @ v.T
+
+
+def _rotated_noise(shape, root, rng: np.random.Generator, out: np.ndarray | None = None) -> np.ndarray:
     shape = tuple(shape)
-    if shape[-1] != len(w):
-        raise ValueError(f"shape: last axis {shape[-1]} is not the covariance's {len(w)} bands")
-    pcs = rng.standard_normal(shape)
-    pcs *= np.sqrt(w)
-    return np.matmul(pcs, v.T, out=out)
+    if shape[-1] != len(root):
+        raise ValueError(f"shape: last axis {shape[-1]} is not the covariance's {len(root)} bands")
+    return np.matmul(rng.standard_normal(shape), root, out=out)
 
 
 def covariance_from_dark(dark) -> np.ndarray:
@@ -268,11 +276,11 @@ def covariance_from_dark(dark) -> np.ndarray:
 def line_noise(line_indices, samples: int, covariance: np.ndarray, seed: int) -> np.ndarray:
     """Correlated noise ``(len(line_indices), samples, bands)`` drawn line by line from ``line_rng``."""
     bands = np.shape(covariance)[0]
-    pcs = principal_components(covariance)  # once for all lines: the same rotation as correlated_noise's
+    root = noise_root(covariance)  # once for all lines: correlated_noise's
     lines = np.atleast_1d(line_indices)
     out = np.empty((len(lines), samples, bands))
     for k, i in enumerate(lines):  # each line's noise straight into its row (no list of them to stack)
-        _rotated_noise((samples, bands), pcs, line_rng(seed, STREAM_NOISE, i), out=out[k])
+        _rotated_noise((samples, bands), root, line_rng(seed, STREAM_NOISE, i), out=out[k])
     return out
 
 
