@@ -143,7 +143,9 @@ async def test_a_query_without_answer_is_sent_again(emulators, configs, transpor
     await dev.connect()
     try:
         emulators.inject("weather", "mute", 1)
-        assert (await dev.read(timeout=0.5))["outTemp"] is not None
+        # Each try has the whole timeout: 2 s, not 0.5, so that a loaded machine's late answer to the second
+        # try still counts (a 0.5 s one timed out in a CI run with the hypervisor stealing time).
+        assert (await dev.read(timeout=2.0))["outTemp"] is not None
     finally:
         await dev.close()
     once = station(emulators, configs, transport, config=dataclasses.replace(configs.weather, retries=0))
