@@ -164,6 +164,8 @@ def checksum(body: str) -> str:
 
 
 _REPLY = re.compile(r"@(\d{1,3}) (\d{1,2}) (?:(\d{1,2}) )?(OK|RJ) (IDLE|BUSY) (--|[A-Z]{2}) ?(.*)")
+#: What is left of a reply line after its start was cut: only the characters replies are made of.
+_TAIL = re.compile(rb"[0-9A-Za-z .:+-]*\r?\n")
 _SUM = re.compile(r"(.*):([0-9A-F]{2})")
 
 
@@ -235,10 +237,17 @@ class ZaberTurntable(Turntable):
         t_write = time.monotonic()
         port.write(line.encode())
         deadline = t_write + t
+        first = True
         while True:
             raw = port.readline()
             if not raw.endswith(b"\n"):
                 raise DeviceTimeout(DEVICE, f"no complete reply to {line.strip()!r} in {t} s", raw=raw or None)
+            if first and not raw.startswith((b"@", b"!", b"#")) and _TAIL.fullmatch(raw):
+                # The rest of a late reply whose start the input reset discarded (a reply's own characters,
+                # no '@'): skipped, where a garbled reply (bytes no reply holds) is still one to report.
+                first = False
+                continue
+            first = False
             if not raw.startswith((b"!", b"#")) and (mid is None or _reply_id(raw) in (mid, None)):
                 # a line that does not parse is returned too: parse_reply says what is wrong
                 return raw, Exchange(t_write, time.monotonic(), len(line), len(raw))
