@@ -42,7 +42,8 @@ from controller.products import instrument_of, mount_of, require_complete, site_
 from controller.records import Record, RecordError, read_record
 from sim import atmosphere as atmos
 from sim.pose import Pose
-from sim.render import TRUTH_IMAGES, RenderContext, SceneWorld, counts_lines, counts_window, render_lines, scene_lines
+from sim.render import (TRUTH_IMAGES, RenderContext, SceneWorld, counts_lines, counts_window, render_lines,
+                        render_lines_to, scene_lines)
 from sim.scene.config import SceneConfig
 from sim.sensor import SensorEffects, covariance_from_dark
 from sim.sky_cache import SkyBake
@@ -264,11 +265,8 @@ def _threaded(ctx: RenderContext, chunks, blocks, files, workers: int, log) -> t
     for c, idx in enumerate(chunks):
         owner[idx] = c
 
-    def store(line, arrays):
-        _store_lines(files, line, arrays)
-
     def render(idx):
-        render_lines(ctx, idx, sink=store)
+        render_lines_to(ctx, idx, lambda line, arrays: _store_lines(files, line, arrays))
 
     def counts(lo, hi, *_rendered):
         return _store_counts(files, lo, counts_lines(ctx, files["radiance"], lo, hi))

@@ -857,7 +857,7 @@ def _render_line(scan: _Scan, ctx: RenderContext, line: int, lit: bool) -> dict[
     return out
 
 
-def render_lines(context: RenderContext, line_indices, sink=None) -> dict[str, np.ndarray] | None:
+def render_lines(context: RenderContext, line_indices) -> dict[str, np.ndarray]:
     """Radiance ``(n, samples, bands)`` float32 [W m-2 sr-1 um-1] and truth images ``(n, samples)`` of these lines.
 
     Truth images (``TRUTH_IMAGES``): ``material`` and ``object`` (the index
@@ -868,32 +868,30 @@ def render_lines(context: RenderContext, line_indices, sink=None) -> dict[str, n
     ``range_m`` (mean range; NaN where nothing was hit). Shutter-closed lines
     see no scene: the fill values, and zero radiance but within the PSF's reach of an open line
     (``scene_lines``). Each line depends only on
-    the context and its own index, so any chunking gives the same bits. With ``sink``, each line's arrays
-    (``radiance`` ``(samples, bands)`` and the truth images ``(samples,)``) go to ``sink(line, arrays)`` as the
-    line is made, and nothing is returned.
+    the context and its own index, so any chunking gives the same bits.
     """
+    rows: list[dict[str, np.ndarray]] = []
+    render_lines_to(context, line_indices, lambda line, arrays: rows.append(arrays))
+    if not rows:
+        inst = context.instrument
+        return {"radiance": np.zeros((0, inst.pixels_per_line, inst.bands), np.float32),
+                **{k: np.zeros((0, inst.pixels_per_line), TRUTH_IMAGES[k][0]) for k in TRUTH_IMAGES}}
+    return {k: np.stack([r[k] for r in rows]) for k in ["radiance", *TRUTH_IMAGES]}
+
+
+def render_lines_to(context: RenderContext, line_indices, sink) -> None:
+    """``render_lines``, each line handed to ``sink(line, arrays)`` as it is made (``radiance``
+    ``(samples, bands)`` and the truth images ``(samples,)``): no chunk of lines to stack and copy again."""
     idx = [int(i) for i in np.atleast_1d(line_indices)]
     bad = [i for i in idx if not 0 <= i < context.lines]
     if bad:
         raise ValueError(f"line_indices: line {bad[0]} outside the record's {context.lines} lines")
     lit = scene_lines(context)
     scan = _scan(context) if lit[idx].any() else None
-    if sink is not None:  # each line handed on as it is made: no chunk of them to stack and copy again
-        for i in idx:
-            sink(i, _render_line(scan, context, i, bool(lit[i])))
-        rows = []
-    else:
-        rows = [_render_line(scan, context, i, bool(lit[i])) for i in idx]
+    for i in idx:
+        sink(i, _render_line(scan, context, i, bool(lit[i])))
     if scan is not None and scan.texels is not None:
         scan.texels[1].flush()  # this call's new texels, one shard for the next hour
-    if sink is not None:
-        return None
-    keys = ["radiance", *TRUTH_IMAGES]
-    if not rows:
-        inst = context.instrument
-        return {"radiance": np.zeros((0, inst.pixels_per_line, inst.bands), np.float32),
-                **{k: np.zeros((0, inst.pixels_per_line), TRUTH_IMAGES[k][0]) for k in TRUTH_IMAGES}}
-    return {k: np.stack([r[k] for r in rows]) for k in keys}
 
 
 # --- counts ------------------------------------------------------------------------------------------------------

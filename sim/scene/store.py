@@ -44,9 +44,8 @@ def scene_file(folder: Path, cfg: SceneConfig, *, seed: int, include_truth_only:
     return Path(folder) / f"scene-{h.hexdigest()[:24]}.pkl"
 
 
-def cached_scene(folder: Path, cfg: SceneConfig, *, seed: int, include_truth_only: bool) -> Scene:
-    """The scene of ``cfg`` from ``folder`` if it is there, else built (``build_scene``) and kept there."""
-    path = scene_file(folder, cfg, seed=seed, include_truth_only=include_truth_only)
+def _read(path: Path) -> Scene | None:
+    """The scene kept at ``path``; None if there is none, or if it is unreadable (then reported and removed)."""
     try:
         with open(path, "rb") as f:
             scene = pickle.load(f)
@@ -54,12 +53,16 @@ def cached_scene(folder: Path, cfg: SceneConfig, *, seed: int, include_truth_onl
             raise ValueError(f"it holds a {type(scene).__name__}, not a Scene")
         return scene
     except FileNotFoundError:
-        pass
+        return None
     except Exception as e:  # noqa: BLE001 - any unreadable file is built again, whatever pickle raised
         print(f"scene cache: {path} is unreadable ({type(e).__name__}: {e}); the scene will be built again",
               file=sys.stderr, flush=True)
         path.unlink(missing_ok=True)
-    scene = build_scene(cfg, include_truth_only=include_truth_only, seed=seed)
+        return None
+
+
+def _write(path: Path, scene: Scene) -> None:
+    """Keep ``scene`` at ``path`` atomically (a temporary file beside it, then renamed)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".scene-", suffix=".pkl.tmp", dir=path.parent)
     try:
@@ -69,4 +72,13 @@ def cached_scene(folder: Path, cfg: SceneConfig, *, seed: int, include_truth_onl
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def cached_scene(folder: Path, cfg: SceneConfig, *, seed: int, include_truth_only: bool) -> Scene:
+    """The scene of ``cfg`` from ``folder`` if it is there, else built (``build_scene``) and kept there."""
+    path = scene_file(folder, cfg, seed=seed, include_truth_only=include_truth_only)
+    scene = _read(path)
+    if scene is None:
+        scene = build_scene(cfg, include_truth_only=include_truth_only, seed=seed)
+        _write(path, scene)
     return scene
