@@ -117,10 +117,25 @@ def pixel_directions(instrument: Instrument, poses, oversampling: int | None = N
     ifov = np.radians(instrument.ifov_deg)
     s = np.arange(instrument.pixels_per_line, dtype=float)
     elev = np.radians(instrument.scan_angle_start_deg) - (s[None, :, None] + offsets[:, None, :, 0]) * ifov
-    azim = (offsets[:, None, :, 1] - 0.5) * ifov  # (lines, 1, N*N): the same for every sample of a line
-    cos_e = np.cos(elev)
-    body = np.stack([np.sin(azim) * cos_e, np.cos(azim) * cos_e, np.sin(elev)], -1)
-    return np.einsum("lij,lskj->lski", rot, body)
+    azim = (offsets[:, :, 1] - 0.5) * ifov  # (lines, N*N): the same for every sample of a line
+    out = np.empty((*elev.shape, 3))
+    _turned_rays(np.ascontiguousarray(rot, np.float64), np.cos(elev), np.sin(elev), np.cos(azim), np.sin(azim), out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _turned_rays(rot, cos_e, sin_e, cos_a, sin_a, out):
+    """``out[l, s, k] = rot[l] @ (sin a cos e, cos a cos e, sin e)``, the body rays of elevation e (``cos_e``,
+    ``sin_e`` ``(lines, samples, N*N)``) and azimuth a (``cos_a``, ``sin_a`` ``(lines, N*N)``) turned into the
+    scene; each dot product summed as ``(x0 + x2) + x1``, the order numpy's einsum gave them here (the same
+    bits; it stacked and multiplied 1.6 x the time of the rest of a line's rays)."""
+    for li in range(cos_e.shape[0]):
+        r = rot[li]
+        for s in range(cos_e.shape[1]):
+            for k in range(cos_e.shape[2]):
+                bx, by, bz = sin_a[li, k] * cos_e[li, s, k], cos_a[li, k] * cos_e[li, s, k], sin_e[li, s, k]
+                for i in range(3):
+                    out[li, s, k, i] = (r[i, 0] * bx + r[i, 2] * bz) + r[i, 1] * by
 
 
 # --- optics ----------------------------------------------------------------------------------------------------
