@@ -7,7 +7,7 @@ from scipy import ndimage
 
 from controller.config import config_path, load
 from sim.instrument import Instrument
-from sim.pose import Mount, Pose, look_direction, mount_pose
+from sim.pose import Mount, Pose, look_direction, mount_pose, rotation_matrix
 from sim.sensor import (apply_psf, correlated_noise, covariance_from_dark, dark_lines, line_noise,
                         pixel_directions, principal_components, psf_kernel, subpixel_offsets, to_counts)
 
@@ -211,6 +211,23 @@ def test_pixel_directions_shape_units_and_scan_order(misi):
     np.testing.assert_allclose(elev[:, 0], -3.0 - 0.5 * inst.ifov_deg, atol=1e-9)
     az = np.degrees(np.arctan2(d[..., 0], d[..., 1])).mean(-1) % 360
     np.testing.assert_allclose(az[:, 0], 80.0 + np.arange(40) * inst.ifov_deg, atol=1e-9)
+
+
+def test_pixel_directions_turn_the_body_rays_as_rotation_matrix_times_vector(misi):
+    """The compiled turn against numpy's einsum of ``sim.pose.rotation_matrix`` and the documented body rays
+    (sin a cos e, cos a cos e, sin e), rolled and pitched poses, jittered sub-samples."""
+    inst, _, poses = _small(misi, 12.0)
+    poses = [Pose(p.x_m, p.y_m, p.z_m, roll_deg=7.0 * k, pitch_deg=p.pitch_deg, yaw_deg=p.yaw_deg)
+             for k, p in enumerate(poses[:6])]
+    rngs = [np.random.default_rng([3, k]) for k in range(len(poses))]
+    d = pixel_directions(inst, poses, oversampling=3, rng=rngs)
+    off = np.stack([subpixel_offsets(3, np.random.default_rng([3, k])) for k in range(len(poses))])
+    ifov = np.radians(inst.ifov_deg)
+    elev = np.radians(inst.scan_angle_start_deg) - (np.arange(48.0)[None, :, None] + off[:, None, :, 0]) * ifov
+    azim = (off[:, None, :, 1] - 0.5) * ifov
+    body = np.stack([np.sin(azim) * np.cos(elev), np.cos(azim) * np.cos(elev), np.sin(elev)], -1)
+    rot = np.stack([rotation_matrix(p.roll_deg, p.pitch_deg, p.yaw_deg) for p in poses])
+    np.testing.assert_allclose(d, np.einsum("lij,lskj->lski", rot, body), rtol=0, atol=1e-15)
 
 
 def test_subsamples_are_stratified_inside_the_ifov():
