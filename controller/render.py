@@ -118,11 +118,6 @@ def site_cache_dir(record: Path) -> Path:
     return Path(record).parent / "cache"
 
 
-def _cache_dir(bake: SkyBake | None) -> str | None:
-    """The site's cache folder, where the built scene is kept too, when the render uses the sky cache."""
-    return None if bake is None else bake.directory
-
-
 def build_context(rec: Record, *, seed: int | None = None, world=None, effects: SensorEffects | None = None,
                   sky_rays: int = 16, sky_bake: SkyBake | None = None) -> RenderContext:
     """The model's render context for a record: its poses, times, shutter, weather; the measured dark lines'
@@ -149,9 +144,10 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
     bias = np.asarray(raw[start_dark], float).mean(axis=(0, 1))
     if seed is None:
         seed = int(rec.manifest["start"].get("seed", 0))
+    # With the sky cache, the built scene is kept in the site's cache folder too.
+    world = world or SceneWorld(scene_config(rec), cache_dir=None if sky_bake is None else sky_bake.directory)
     return RenderContext(instrument=inst, site=site, mount=mount, poses=poses, times_utc=times, shutter_closed=closed,
-                         atmosphere=atm, world=world or SceneWorld(scene_config(rec), cache_dir=_cache_dir(sky_bake)),
-                         seed=seed,
+                         atmosphere=atm, world=world, seed=seed,
                          effects=effects or SensorEffects(noise_source="dark"), sky_rays=sky_rays,
                          bias_counts=bias, noise_covariance_counts2=cov, sky_bake=sky_bake)
 
