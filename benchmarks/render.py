@@ -17,8 +17,9 @@ the ``direct`` integrator with 1 emitter sample and 16 BSDF (cosine) samples per
 ``MITSUBA_LINES`` lines spread over the scan and is extrapolated per line to the 1600 (printed as such).
 
 Ours renders two hours of one site: the first with the site's sky cache empty (``sim.sky_cache``: background
-rays cast per surface texel as the hour meets them, ``full_panorama_s``), then the next hour (the sun an hour
-on; ``second_hour_s``), which reuses the cache and traces only the primary and shadow rays. Each hour runs in a
+rays cast per surface texel as the hour meets them, and packed into one table at the hour's end,
+``full_panorama_s``), then the next hour (the sun an hour on; ``second_hour_s``), which maps the packed cache
+and traces only the primary and shadow rays. Each hour runs in a
 fresh process, as ``microscene process`` gives each record: the world is built and the cache and the kernels
 loaded inside the timed call, every hour.
 
@@ -143,11 +144,12 @@ def ours(hour: int, cache: Path) -> dict:
 
 
 def cached_texels(cache: Path) -> tuple[int, int, float]:
-    """Texels in the site's sky cache (duplicates across shards counted once), its shard files and MB."""
-    files = sorted(cache.rglob("texels-*.npz"))
-    ids = [np.load(f)["ids"] for f in files]
-    return (len(np.unique(np.concatenate(ids))) if ids else 0, len(files),
-            sum(f.stat().st_size for f in files) / 1e6)
+    """Texels in the site's sky cache (counted once, whichever of its packs and shards hold them), its files
+    (``sim.sky_cache``: packs after an hour's ``pack_texels``, shards before) and MB."""
+    packs, shards = sorted(cache.rglob("packed-*")), sorted(cache.rglob("texels-*.npz"))
+    ids = [np.load(p / "ids.npy") for p in packs] + [np.load(f)["ids"] for f in shards]
+    size = sum(f.stat().st_size for p in packs for f in p.iterdir()) + sum(f.stat().st_size for f in shards)
+    return len(np.unique(np.concatenate(ids))) if ids else 0, len(packs) + len(shards), size / 1e6
 
 
 def traced_rays(ctx: RenderContext, texels: int) -> tuple[float, float, float]:
@@ -251,9 +253,9 @@ def main():
         # (its sky cache empty: the texels are cast as the hour meets them), then the next hour of the same
         # site (the sun an hour on, the same scene: the cache reused), each in a fresh process.
         ours_fig = ours(0, cache)
-        texels, shards, cache_mb = cached_texels(cache)
+        texels, files, cache_mb = cached_texels(cache)
         second_fig = ours(1, cache)
-        _, shards_after, _ = cached_texels(cache)
+        texels_after, _, _ = cached_texels(cache)
     # The site folder is gone: what follows builds its scan in this process, with nothing kept on disk.
     ctx = replace(ctx, sky_bake=replace(ctx.sky_bake, directory=None), world=replace(ctx.world, cache_dir=None))
     rays, rays_uncached, hit_frac = traced_rays(ctx, texels)
@@ -268,7 +270,7 @@ def main():
           f"sky_rays={ctx.sky_rays} workers={WORKERS}")
     bake = ctx.sky_bake
     print(f"sky_cache_rays_per_texel={bake.rays} sky_cache_texel_px={bake.texel_px} sky_cache_texels={texels} "
-          f"sky_cache_shards={shards} sky_cache_mb={cache_mb:.1f} second_hour_new_shards={shards_after - shards}")
+          f"sky_cache_files={files} sky_cache_mb={cache_mb:.1f} second_hour_new_texels={texels_after - texels}")
     # The machine is shared: the 1-minute load average before and after says how much of it we had.
     print(f"load_avg_before={load_before:.2f} load_avg_after={os.getloadavg()[0]:.2f} cores={os.cpu_count()}")
     print(f"jit_warmup_s={jit_s:.1f}")

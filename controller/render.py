@@ -42,8 +42,8 @@ from controller.products import instrument_of, mount_of, require_complete, site_
 from controller.records import Record, RecordError, read_record
 from sim import atmosphere as atmos
 from sim.pose import Pose
-from sim.render import (TRUTH_IMAGES, RenderContext, SceneWorld, counts_lines, counts_window, render_lines,
-                        render_lines_to, scene_lines)
+from sim.render import (TRUTH_IMAGES, RenderContext, SceneWorld, counts_lines, counts_window, pack_texels,
+                        render_lines, render_lines_to, scene_lines)
 from sim.scene.config import SceneConfig
 from sim.sensor import SensorEffects, covariance_from_dark
 from sim.sky_cache import SkyBake
@@ -321,9 +321,13 @@ def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str
             client.close()
     else:
         t_render, saturated = _threaded(ctx, chunks, blocks, files, workers, log)
+    t_counts = time.perf_counter() - t0 - t_render
+    t_pack = time.perf_counter()
+    pack_texels(ctx)  # the site cache's new texels in one table for the next hour
+    t_pack = time.perf_counter() - t_pack
     for a in files.values():
         _flush(a)
-    return {"render_s": t_render, "counts_s": time.perf_counter() - t0 - t_render, "chunks": len(chunks),
+    return {"render_s": t_render, "counts_s": t_counts, "pack_s": t_pack, "chunks": len(chunks),
             "saturated_lines": sorted(saturated)}
 
 

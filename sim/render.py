@@ -291,7 +291,7 @@ def _reflectance_basis(world: BuiltWorld) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _path_tables(path: atmos.AtmosphericPath, irr: atmos.SolarIrradiance, reflectance: np.ndarray, m: np.ndarray):
-    """Band-space path tables on ``RANGE_NODES_M``: transmission ``(3, K, J + 1, B)`` and radiance ``(K, 3, B)``.
+    """Band-space path transmission ``(3, K, J + 1, B)`` on ``RANGE_NODES_M``.
 
     The band transmission of light ``e`` reflected by curve ``j`` of ``reflectance`` ``(J, W)`` is
     ``B[tau2 e r_j] / B[e r_j]`` (B: band integration), for ``e`` the sun's, the sky's and the global
@@ -306,7 +306,7 @@ def _path_tables(path: atmos.AtmosphericPath, irr: atmos.SolarIrradiance, reflec
         den = light @ m.T
         flat = (tau * e) @ m.T / np.maximum(e @ m.T, 1e-300)
         out.append(np.where(den > 0, num / np.where(den > 0, den, 1.0), flat[:, None, :]))
-    return np.stack(out), path.radiance_components(RANGE_NODES_M) @ m.T
+    return np.stack(out)
 
 
 def _background_ratio(tau: np.ndarray, nm: int) -> np.ndarray:
@@ -320,23 +320,27 @@ def _background_ratio(tau: np.ndarray, nm: int) -> np.ndarray:
 
 def _scan(ctx: RenderContext) -> _Scan:
     def make():
-        world = _cached("world", ctx.world, ctx.world.build)
-        # The site's texels are read from disk on a thread of their own while the path tables are made (a
-        # threaded render's other threads wait for this scan).
+        # What needs no world (the suns, the path) is made on a thread of its own while the world is built, and
+        # the site's texels are read on it after (a threaded render's other threads wait for this scan).
         with ThreadPoolExecutor(1) as pool:
-            loading = None
+            light = pool.submit(_scan_light, ctx)
+            world = _cached("world", ctx.world, ctx.world.build)
             if ctx.sky_bake is not None:
                 geo, key = _texel_geometry(world, ctx)
                 loading = pool.submit(TexelStore, key, ctx.sky_bake.rays, ctx.sky_bake.directory)
-            parts = _scan_parts(ctx, world)
-            return _Scan(world, *parts, None if loading is None else (geo, loading.result()))
+            m, path, doy, zen, to_sun, rotations, irr, lu = light.result()
+            basis, z_range = _reflectance_basis(world)
+            tau = _path_tables(path, irr, basis, m)
+            return _Scan(world, m, path, doy, zen, to_sun, rotations, basis, z_range, tau, lu,
+                         _background_ratio(tau, len(world.materials.names)),
+                         None if ctx.sky_bake is None else (geo, loading.result()))
 
     return _cached("scan", ctx, make)
 
 
-def _scan_parts(ctx: RenderContext, world: BuiltWorld) -> tuple:
-    """``_Scan``'s fields from ``bands`` to ``background_ratio``: the band responses, the sun of every line and
-    the hour's path tables."""
+def _scan_light(ctx: RenderContext) -> tuple:
+    """What a scan's light needs of the context alone: the band responses, the sun of every line, each pose's
+    rotation, and the hour's path with its irradiance and band path-radiance table ``(K, 3, B)``."""
     inst = ctx.instrument
     if ctx.spectral_response is None:
         m = band_matrix(MODEL_WAVELENGTH_NM, inst.band_center_nm, inst.band_fwhm_nm)
@@ -359,10 +363,8 @@ def _scan_parts(ctx: RenderContext, world: BuiltWorld) -> tuple:
     doy = int((day - day.astype("datetime64[Y]")).astype(int)) + 1
     irr = atmos.solar_irradiance(atm, float(zen[mid]), doy)
     path = atmos.AtmosphericPath.build(atm, irr, to_sun[mid])
-    basis, z_range = _reflectance_basis(world)
-    tau, lu = _path_tables(path, irr, basis, m)
-    ratio = _background_ratio(tau, len(world.materials.names))
-    return m, path, doy, zen, to_sun, pose_rotations(ctx.poses), basis, z_range, tau, lu, ratio
+    return (m, path, doy, zen, to_sun, pose_rotations(ctx.poses), irr,
+            path.radiance_components(RANGE_NODES_M) @ m.T)
 
 
 # --- one line ----------------------------------------------------------------------------------------------------
@@ -893,6 +895,16 @@ def render_lines_to(context: RenderContext, line_indices, sink) -> None:
     if scan is not None and scan.texels is not None:
         scan.texels[1].flush()  # this call's new texels, one shard for the next hour
 
+
+
+def pack_texels(context: RenderContext) -> Path | None:
+    """Merge the site cache's texel files (what this hour cast and what it read) into one pack for the next
+    hours (``sim.sky_cache.TexelStore.pack``); None without a cache folder, or with nothing to merge."""
+    bake = context.sky_bake
+    if bake is None or bake.directory is None:
+        return None
+    _, key = _texel_geometry(_cached("world", context.world, context.world.build), context)
+    return TexelStore(key, bake.rays, bake.directory).pack()
 
 # --- counts ------------------------------------------------------------------------------------------------------
 

@@ -24,8 +24,11 @@ On disk (``SkyBake.directory``): ``sky-<key>/texels-<digest>.npz`` shards,
 each written atomically (temporary file + rename) by the render that cast
 them; ``key`` hashes ``CODE_VERSION``, the built scene's geometry and
 materials (so any change to the scene config or to the code that builds it
-invalidates it) and the bake settings. An unreadable shard is reported in one
-line on stderr, removed, and its texels are cast again.
+invalidates it) and the bake settings. After an hour's render, ``pack``
+merges a folder's shards into one sorted table, ``sky-<key>/packed-<digest>/``
+(``ids.npy``, ``mat.npy``, ``meta.json``), which later hours map into memory
+instead of reading and merging dozens of shards. An unreadable shard or pack
+is reported in one line on stderr, removed, and its texels are cast again.
 
 Approximations against the per-sub-sample path (``sim.render._trace_line``
 without a bake): the rays leave the texel's centroid, not the hit point
@@ -38,7 +41,9 @@ paths within their sampling noise).
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -542,10 +547,15 @@ class _Pending:
     n: int = 0
 
 
+#: A folder's packed tables (``TexelStore.pack``).
+PACKS = "packed-*"
+
+
 class TexelStore:
     """Cast texels: their ids and the material (int8, -1 sky) each of their rays met.
 
-    What was loaded is ``mat`` (the shards' rows as read), found through ``ids`` (sorted, unique) and
+    What was loaded is ``mat`` (the packs' and shards' rows as read; one pack alone stays mapped from its
+    file), found through ``ids`` (sorted, unique) and
     ``rows`` (each id's row of ``mat``), read-only once loaded and shared by the threads of a process. What
     a thread cast since its last flush (its ``render_lines`` call) is its own (``_Pending``), written out and
     dropped at its ``flush``: threads never write what another reads, and a texel two of them cast is the
@@ -558,7 +568,7 @@ class TexelStore:
         self.ids = np.zeros(0, np.int64)
         self.rows = np.zeros(0, np.int64)
         self.mat = np.zeros((0, rays), np.int8)
-        self.loaded_files = 0
+        self.files: list[Path] = []  # the shards and packs read
         if self.folder is not None and self.folder.is_dir():
             self._load()
         self._local = threading.local()
@@ -588,18 +598,40 @@ class TexelStore:
             return None
         return i, m
 
+    def _read_pack(self, path: Path):
+        """A pack's ``(ids, mat)``, mapped copy-on-write (only the rows an hour meets are paged in), or None if it
+        is gone or unreadable (then removed)."""
+        try:
+            meta = json.loads((path / "meta.json").read_text())
+            i = np.load(path / "ids.npy", mmap_mode="c", allow_pickle=False)
+            m = np.load(path / "mat.npy", mmap_mode="c", allow_pickle=False)
+            if (meta.get("key") != self.key or i.dtype != np.int64 or m.dtype != np.int8
+                    or m.shape != (len(i), self.rays)):
+                raise ValueError("its contents do not match this cache's key and shape")
+            if len(i) > 1 and not np.all(i[1:] > i[:-1]):
+                raise ValueError("its ids are not sorted and unique")
+        except FileNotFoundError:
+            return None  # replaced meanwhile by a newer pack
+        except Exception as e:  # noqa: BLE001 - any unreadable pack is rebuilt, whatever numpy or json raised
+            _warn(f"{path} is unreadable ({type(e).__name__}: {e}); its texels will be cast again")
+            shutil.rmtree(path, ignore_errors=True)
+            return None
+        return i, m
+
     def _load(self) -> None:
         assert self.folder is not None
         ids, mats = [], []
-        for path in sorted(self.folder.glob("texels-*.npz")):
-            got = self._read(path)
+        for path in sorted(self.folder.glob(PACKS)) + sorted(self.folder.glob("texels-*.npz")):
+            got = self._read_pack(path) if path.is_dir() else self._read(path)
             if got is not None:
                 ids.append(got[0])
                 mats.append(got[1])
-                self.loaded_files += 1
-        if ids:
-            # Each shard is sorted: a stable sort merges their runs, and of an id two shards hold (the same
-            # bits, cast by two chunks) the first is kept. The rows stay where they were read (no ~100 MB
+                self.files.append(path)
+        if len(ids) == 1:  # one pack (or shard): sorted and unique already, its rows in order
+            self.ids, self.rows, self.mat = ids[0], np.arange(len(ids[0])), mats[0]
+        elif ids:
+            # Each part is sorted: a stable sort merges their runs, and of an id two parts hold (the same
+            # bits, cast by two chunks) the first is kept. The rows stay where they were read (no ~50 MB
             # gather of the whole table into sorted order).
             all_ids = np.concatenate(ids)
             order = np.argsort(all_ids, kind="stable")
@@ -608,6 +640,32 @@ class TexelStore:
             first[1:] = s[1:] != s[:-1]
             self.ids, self.rows = s[first], order[first]
             self.mat = np.concatenate(mats)
+
+    def pack(self) -> Path | None:
+        """Write what was loaded as one pack (sorted rows), then remove the files it came from; the pack's path,
+        or None where there was nothing to merge (one file or none). A texel another process writes meanwhile
+        stays in its own shard; one a reader misses while the files change is cast again (the same bits)."""
+        if self.folder is None or len(self.files) < 2:
+            return None
+        digest = hashlib.sha256(self.ids.tobytes()).hexdigest()[:20]
+        final = self.folder / f"packed-{digest}"
+        tmp = Path(tempfile.mkdtemp(prefix=".packing-", dir=self.folder))
+        try:
+            np.save(tmp / "ids.npy", np.asarray(self.ids))
+            np.save(tmp / "mat.npy", np.asarray(self.mat[self.rows]))
+            (tmp / "meta.json").write_text(json.dumps({"key": self.key, "rays": self.rays, "texels": len(self.ids)}))
+            os.rename(tmp, final)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not final.is_dir():
+                raise
+            # the same texels were packed by another process: its pack is this one
+        for path in self.files:
+            if path.is_dir() and path != final:
+                shutil.rmtree(path, ignore_errors=True)
+            elif not path.is_dir():
+                path.unlink(missing_ok=True)
+        return final
 
     def tables(self):
         """``(ids, rows, mat)`` of what was loaded and of what this thread cast since its last flush

@@ -90,11 +90,14 @@ def test_with_the_sky_cache_the_twin_has_the_same_bits_with_one_and_two_workers_
     assert r.returncode == 0, r.stderr
     cold = twin(b)
     assert twin(a) == cold
-    shards = sorted((tmp_path / "site2" / "cache").rglob("texels-*.npz"))
-    assert shards
+    def cache_files():  # the texels' packs and shards (a render packs what it cast: one table left)
+        return sorted(p.name for p in (tmp_path / "site2" / "cache").glob("sky-*/*"))
+
+    files = cache_files()
+    assert len(files) == 1 and files[0].startswith("packed-")
     assert render(b, "--workers", "2", "--sky-cache").returncode == 0
     assert twin(b) == cold
-    assert sorted((tmp_path / "site2" / "cache").rglob("texels-*.npz")) == shards   # nothing cast again
+    assert cache_files() == files   # nothing cast again
 
 
 def _break_prf(rec: Path):

@@ -134,6 +134,65 @@ def test_cached_renders_are_bit_identical_whatever_the_chunking_and_cold_or_warm
     assert not np.array_equal(next_hour["radiance"], cold["radiance"])
 
 
+
+def test_a_packed_cache_holds_every_texel_of_its_shards_and_renders_the_same_bits(context, tmp_path):
+    """``pack_texels`` after an hour: the shards of three chunks become one sorted table (and are removed); a
+    worker reading it renders the bits of the shards and casts nothing; with one file there is nothing to pack."""
+    ctx = _cached(context, tmp_path / "cache")
+    parts = []
+    for c in ([0, 1, 2, 3, 4], [5, 6, 7, 8, 9], [10, 11, 12, 13]):
+        _fresh_worker()
+        parts.append(render_lines(ctx, c))
+    shards = sorted((tmp_path / "cache").rglob("texels-*.npz"))
+    assert len(shards) == 3
+    ids = np.unique(np.concatenate([np.load(f)["ids"] for f in shards]))
+    _fresh_worker()
+    pack = render.pack_texels(ctx)
+    assert pack is not None and pack.is_dir() and not list((tmp_path / "cache").rglob("texels-*.npz"))
+    np.testing.assert_array_equal(np.load(pack / "ids.npy"), ids)
+    _fresh_worker()
+    from_pack = render_lines(ctx, range(LINES))
+    _same({k: np.concatenate([p[k] for p in parts]) for k in from_pack}, from_pack)
+    assert [p.name for p in pack.parent.iterdir()] == [pack.name]  # nothing new cast, nothing left over
+    _fresh_worker()
+    assert render.pack_texels(ctx) is None and pack.is_dir()
+
+
+def test_packing_keeps_a_shard_written_after_it_read_the_folder(tmp_path):
+    """``TexelStore.pack`` removes only the files it merged: a shard another process writes meanwhile stays, and
+    the next store reads both."""
+    for ids in ([3, 9], [5]):
+        writer = sky_cache.TexelStore("k", 4, str(tmp_path))
+        writer.add(np.array(ids, np.int64), np.full((len(ids), 4), ids[0], np.int8))
+        writer.flush()
+    packer = sky_cache.TexelStore("k", 4, str(tmp_path))
+    late = sky_cache.TexelStore("k", 4, str(tmp_path))
+    late.add(np.array([7], np.int64), np.full((1, 4), 7, np.int8))
+    late_shard = late.flush()
+    pack = packer.pack()
+    assert sorted(p.name for p in pack.parent.iterdir()) == sorted([pack.name, late_shard.name])
+    store = sky_cache.TexelStore("k", 4, str(tmp_path))
+    assert store.ids.tolist() == [3, 5, 7, 9]
+    assert store.mat[store.rows][:, 0].tolist() == [3, 5, 7, 3]
+
+
+def test_an_unreadable_pack_is_reported_in_one_line_and_cast_again(context, tmp_path, capsys):
+    ctx = _cached(context, tmp_path / "cache")
+    for c in (range(0, 7), range(7, LINES)):
+        _fresh_worker()
+        render_lines(ctx, c)
+    _fresh_worker()
+    first = render_lines(ctx, range(LINES))
+    pack = render.pack_texels(ctx)
+    (pack / "mat.npy").write_bytes((pack / "mat.npy").read_bytes()[:200])   # cut short
+    capsys.readouterr()
+    _fresh_worker()
+    again = render_lines(ctx, range(LINES))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sky cache: ") and "unreadable" in err[0] and str(pack) in err[0]
+    _same(first, again)
+    assert not pack.exists() and len(list((tmp_path / "cache").rglob("texels-*.npz"))) == 1   # cast again
+
 @pytest.mark.timeout(180)
 def test_a_dask_local_cluster_with_the_cache_equals_the_local_render(context, tmp_path):
     import distributed
