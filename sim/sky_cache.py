@@ -26,7 +26,7 @@ them; ``key`` hashes ``CODE_VERSION``, the built scene's geometry and
 materials (so any change to the scene config or to the code that builds it
 invalidates it) and the bake settings. After an hour's render, ``pack``
 merges a folder's shards into one sorted table, ``sky-<key>/packed-<digest>/``
-(``ids.npy``, ``mat.npy``, ``meta.json``), which later hours map into memory
+(``ids.npy``, ``mat.npy``, ``sky.npy``, ``meta.json``), which later hours map into memory
 instead of reading and merging dozens of shards. An unreadable shard or pack
 is reported in one line on stderr, removed, and its texels are cast again.
 
@@ -139,25 +139,54 @@ def _texel_ids(face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, out):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _search(table, t):
-    """Index of ``t`` in the sorted ``table``, -1 if absent."""
-    lo, hi = 0, table.shape[0]
+def _search(table, t, lo, hi):
+    """Index of ``t`` in the sorted ``table[lo:hi]``, -1 if absent."""
+    end = hi
     while lo < hi:
         mid = (lo + hi) >> 1
         if table[mid] < t:
             lo = mid + 1
         else:
             hi = mid
-    return lo if lo < table.shape[0] and table[lo] == t else -1
+    return lo if lo < end and table[lo] == t else -1
+
+
+#: Ids a step of a loaded table's top index (``TexelStore.top``): its 23 k entries for the MicroScene's 1.45 M
+#: texels stay in the L2 cache, and a search then reads one block of ``_TOP_STEP`` ids (8 cache lines) of the
+#: table instead of ~10 cache lines spread over its 12 MB.
+_TOP_STEP = 64
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _search_indexed(table, top, t):
+    """``_search`` of the whole ``table`` through its top index ``top = table[::_TOP_STEP]``."""
+    b = _search_block(top, t)
+    if b < 0:
+        return -1
+    return _search(table, t, b * _TOP_STEP, min((b + 1) * _TOP_STEP, table.shape[0]))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _search_block(top, t):
+    """The last block whose first id is <= ``t`` (-1: before the first)."""
+    lo, hi = 0, top.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if top[mid] <= t:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo - 1
 
 
 @njit(cache=True, nogil=True)
 def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, refine_sky, max_refine,
-                    ids_a, rows_a, mat_a, ids_b, rows_b, mat_b, tex, ref):
+                    ids_a, top_a, rows_a, sky_a, ids_b, rows_b, mat_b, tex, ref):
     """For each hit ``todo[i]``: its texel (refined while dark, ``TexelGeometry.texels_of``) and where the
-    texel's rays are: ``ref`` a row of ``mat_a`` (>= 0), of ``mat_b`` (-2 - row), or -1 where the store lacks
-    the texel (``tex`` then holds it, to be cast; ``down`` keeps how far the hit was refined)."""
-    k = mat_a.shape[1]
+    texel's rays are: ``ref`` a loaded row (>= 0; ``rows_a`` empty: the row is the id's index), a row of ``mat_b``
+    (-2 - row), or -1 where the store lacks the texel (``tex`` then holds it, to be cast; ``down`` keeps how far
+    the hit was refined). ``sky_a``: each loaded row's sky rays."""
+    k = mat_b.shape[1]
     last_t, last_r = np.int64(-1), np.int64(-1)
     for q in range(todo.shape[0]):
         i = todo[q]
@@ -166,11 +195,11 @@ def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edg
             t = _texel_id(f, P[i], D[i], rng_m[i], down[i], size_per_m, faces, V, fn, edge)
             # Neighbouring sub-samples mostly share a texel: one search for a run of them.
             if t != last_t:
-                j = _search(ids_a, t)
+                j = _search_indexed(ids_a, top_a, t)
                 if j >= 0:
-                    r = rows_a[j]
+                    r = rows_a[j] if rows_a.shape[0] else j
                 else:
-                    j = _search(ids_b, t)
+                    j = _search(ids_b, t, 0, ids_b.shape[0])
                     r = -2 - rows_b[j] if j >= 0 else -1
                 last_t, last_r = t, r
             r = last_r
@@ -182,10 +211,12 @@ def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edg
             # every level, with the same centroid.
             if level == 0 or not edge[f] > TEXEL_BASE_M * 2.0 ** (level - 1):
                 break
-            sky = 0
-            for j in range(k):
-                m = mat_a[r, j] if r >= 0 else mat_b[-2 - r, j]
-                sky += m < 0
+            if r >= 0:
+                sky = np.int64(sky_a[r])
+            else:
+                sky = 0
+                for j in range(k):
+                    sky += mat_b[-2 - r, j] < 0
             if not sky / k < refine_sky:  # the sky-view fraction, as (mat < 0).mean() gives it
                 break
             down[i] += 1
@@ -566,8 +597,10 @@ class TexelStore:
         self.key, self.rays = key, rays
         self.folder = None if directory is None else Path(directory) / f"sky-{key}"
         self.ids = np.zeros(0, np.int64)
-        self.rows = np.zeros(0, np.int64)
+        self.rows = np.zeros(0, np.int64)  # each id's row of ``mat``; empty: its own index
         self.mat = np.zeros((0, rays), np.int8)
+        self.top = np.zeros(0, np.int64)   # every ``_TOP_STEP``-th id (``_search_indexed``)
+        self.sky = np.zeros(0, np.uint8)   # each row's rays that met the sky
         self.files: list[Path] = []  # the shards and packs read
         if self.folder is not None and self.folder.is_dir():
             self._load()
@@ -583,7 +616,8 @@ class TexelStore:
         return p
 
     def _read(self, path: Path):
-        """A shard's ``(ids, mat)``, or None if it is gone or unreadable (then removed, to be cast again)."""
+        """A shard's ``(ids, mat, sky)`` (``sky``: each row's rays that met the sky), or None if it is gone or
+        unreadable (then removed, to be cast again)."""
         try:
             with np.load(path, allow_pickle=False) as z:
                 i, m, key = z["ids"], z["mat"], str(z["key"])
@@ -596,17 +630,17 @@ class TexelStore:
             with _suppress_missing():
                 path.unlink()
             return None
-        return i, m
+        return i, m, (m < 0).sum(axis=1, dtype=np.uint8)
 
     def _read_pack(self, path: Path):
-        """A pack's ``(ids, mat)``, mapped copy-on-write (only the rows an hour meets are paged in), or None if it
+        """A pack's ``(ids, mat, sky)``, mapped copy-on-write (only the rows an hour meets are paged in), or None if it
         is gone or unreadable (then removed)."""
         try:
             meta = json.loads((path / "meta.json").read_text())
-            i = np.load(path / "ids.npy", mmap_mode="c", allow_pickle=False)
-            m = np.load(path / "mat.npy", mmap_mode="c", allow_pickle=False)
-            if (meta.get("key") != self.key or i.dtype != np.int64 or m.dtype != np.int8
-                    or m.shape != (len(i), self.rays)):
+            i, m, sky = (np.load(path / f"{name}.npy", mmap_mode="c", allow_pickle=False)
+                         for name in ("ids", "mat", "sky"))
+            if (meta.get("key") != self.key or i.dtype != np.int64 or m.dtype != np.int8 or sky.dtype != np.uint8
+                    or m.shape != (len(i), self.rays) or sky.shape != i.shape):
                 raise ValueError("its contents do not match this cache's key and shape")
             if len(i) > 1 and not np.all(i[1:] > i[:-1]):
                 raise ValueError("its ids are not sorted and unique")
@@ -616,30 +650,31 @@ class TexelStore:
             _warn(f"{path} is unreadable ({type(e).__name__}: {e}); its texels will be cast again")
             shutil.rmtree(path, ignore_errors=True)
             return None
-        return i, m
+        return i, m, sky
 
     def _load(self) -> None:
         assert self.folder is not None
-        ids, mats = [], []
+        parts = []
         for path in sorted(self.folder.glob(PACKS)) + sorted(self.folder.glob("texels-*.npz")):
             got = self._read_pack(path) if path.is_dir() else self._read(path)
             if got is not None:
-                ids.append(got[0])
-                mats.append(got[1])
+                parts.append(got)
                 self.files.append(path)
-        if len(ids) == 1:  # one pack (or shard): sorted and unique already, its rows in order
-            self.ids, self.rows, self.mat = ids[0], np.arange(len(ids[0])), mats[0]
-        elif ids:
+        if len(parts) == 1:  # one pack (or shard): sorted and unique already, its rows in order (``rows`` empty)
+            self.ids, self.mat, self.sky = (np.asarray(a) for a in parts[0])
+        elif parts:
             # Each part is sorted: a stable sort merges their runs, and of an id two parts hold (the same
             # bits, cast by two chunks) the first is kept. The rows stay where they were read (no ~50 MB
             # gather of the whole table into sorted order).
+            ids, mats, skies = zip(*parts)
             all_ids = np.concatenate(ids)
             order = np.argsort(all_ids, kind="stable")
             s = all_ids[order]
             first = np.ones(len(s), bool)
             first[1:] = s[1:] != s[:-1]
             self.ids, self.rows = s[first], order[first]
-            self.mat = np.concatenate(mats)
+            self.mat, self.sky = np.concatenate(mats), np.concatenate(skies)
+        self.top = np.ascontiguousarray(self.ids[::_TOP_STEP])
 
     def pack(self) -> Path | None:
         """Write what was loaded as one pack (sorted rows), then remove the files it came from; the pack's path,
@@ -652,7 +687,9 @@ class TexelStore:
         tmp = Path(tempfile.mkdtemp(prefix=".packing-", dir=self.folder))
         try:
             np.save(tmp / "ids.npy", np.asarray(self.ids))
-            np.save(tmp / "mat.npy", np.asarray(self.mat[self.rows]))
+            rows = self.loaded_rows()
+            np.save(tmp / "mat.npy", np.asarray(self.mat[rows]))
+            np.save(tmp / "sky.npy", np.asarray(self.sky[rows]))
             (tmp / "meta.json").write_text(json.dumps({"key": self.key, "rays": self.rays, "texels": len(self.ids)}))
             os.rename(tmp, final)
         except OSError:
@@ -668,10 +705,14 @@ class TexelStore:
         return final
 
     def tables(self):
-        """``(ids, rows, mat)`` of what was loaded and of what this thread cast since its last flush
-        (``_resolve_texels``)."""
+        """``(ids, top, rows, sky)`` of what was loaded and ``(ids, rows, mat)`` of what this thread cast since
+        its last flush (``_resolve_texels``)."""
         p = self._mine
-        return self.ids, self.rows, self.mat, p.ids, p.rows, p.buf
+        return self.ids, self.top, self.rows, self.sky, p.ids, p.rows, p.buf
+
+    def loaded_rows(self) -> np.ndarray:
+        """Each loaded id's row of ``mat``."""
+        return self.rows if len(self.rows) else np.arange(len(self.ids))
 
     def rows_of(self, ref: np.ndarray) -> np.ndarray:
         """The ``(n, rays)`` materials of references into ``tables()`` (>= 0: loaded row, else -2 - new row)."""

@@ -173,7 +173,7 @@ def test_packing_keeps_a_shard_written_after_it_read_the_folder(tmp_path):
     assert sorted(p.name for p in pack.parent.iterdir()) == sorted([pack.name, late_shard.name])
     store = sky_cache.TexelStore("k", 4, str(tmp_path))
     assert store.ids.tolist() == [3, 5, 7, 9]
-    assert store.mat[store.rows][:, 0].tolist() == [3, 5, 7, 3]
+    assert store.mat[store.loaded_rows()][:, 0].tolist() == [3, 5, 7, 3]
 
 
 def test_an_unreadable_pack_is_reported_in_one_line_and_cast_again(context, tmp_path, capsys):
@@ -282,7 +282,7 @@ def test_a_loaded_texels_sky_weight_is_computed_once_per_light_node(tmp_path):
             return np.flatnonzero(sel) + 10.0 * node
         return of
 
-    refs = store.rows[np.searchsorted(store.ids, ids)]
+    refs = store.loaded_rows()[np.searchsorted(store.ids, ids)]
     first = store.node_weights(0, refs, compute(0))
     again = store.node_weights(0, refs[::-1], compute(0))
     np.testing.assert_array_equal(again, first[::-1])
@@ -305,12 +305,12 @@ def test_each_thread_keeps_what_it_casts_and_all_share_what_was_loaded(tmp_path)
 
     def caster():
         store.add(np.array([5], np.int64), np.full((1, 4), 2, np.int8))
-        seen["caster"] = store.tables()[3].tolist()
+        seen["caster"] = store.tables()[4].tolist()
         cast.set()
 
     def reader():
         cast.wait(timeout=30)
-        seen["reader"] = store.tables()[3].tolist()
+        seen["reader"] = store.tables()[4].tolist()
         seen["loaded"] = store.tables()[0].tolist()
 
     threads = [threading.Thread(target=f) for f in (caster, reader)]
