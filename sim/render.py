@@ -70,7 +70,7 @@ from numba import njit
 
 from sim import atmosphere as atmos
 from sim.instrument import Instrument
-from sim.materials import MATERIALS, Material, MaterialTable, family_curve, material_table
+from sim.materials import MATERIALS, Material, MaterialTable, material_table
 from sim.pose import Mount, Pose
 from sim.radiometry import MODEL_WAVELENGTH_NM, band_matrix, tabulated_response, ward_lobe
 from sim.sensor import (STREAM_SKY, STREAM_SUBPIXEL, SensorEffects, apply_psf, dark_lines, line_noise, line_rng,
@@ -762,15 +762,17 @@ def _hit_terms(h, dirs, rng, normal, vis, to_sun, nodes, path_sun, g, a_sun, nod
 
 def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat, range_m):
     """Sun, sky and background band products ``(n, B)``, through the path, of textured hits whose family
-    curve clips at [0, 1], from their spectra (``family_curve``): the products are not linear in z there."""
-    wl, m, lib, table = scan.world.materials.wavelength_nm, scan.bands, scan.world.library, scan.world.materials
+    curve clips at [0, 1], from their spectra (``family_curve``, of the basis's family mean and std rows): the
+    products are not linear in z there."""
+    m, table = scan.bands, scan.world.materials
     if not len(mat):  # most lines (~2 in 3 on the MicroScene): no spectra to integrate
         empty = np.zeros((0, m.shape[0]))
         return empty, empty, empty
-    r = np.zeros((len(mat), wl.size))
+    nm = len(table.names)
+    r = np.zeros((len(mat), table.wavelength_nm.size))
     for j in np.unique(mat):
         sel = mat == j
-        r[sel] = family_curve(lib[j], z[sel], wl)
+        r[sel] = np.clip(scan.basis[nm + j] + z[sel][:, None] * scan.basis[2 * nm + j], 0.0, 1.0)
     r *= scan.path.transmission(range_m)
     counts = np.zeros((len(mat), len(table.names)))
     rows, cols = np.nonzero(bg_mat >= 0)

@@ -531,9 +531,12 @@ class TexelGeometry:
         # The CIE shape is relative to the zenith's radiance: s(d) = L(d) / L_zenith * s(zenith) (kept per sun:
         # a light node's lines ask for the same one).
         key = (sun.tobytes(), sky_type)
-        if key not in self._zenith:
-            self._zenith = {key: float(atmos.sky_radiance_shape(np.array([0.0, 0.0, 1.0]), sun, sky_type))}
-        zenith_shape = self._zenith[key]
+        zenith_shape = self._zenith.get(key)
+        if zenith_shape is None:
+            zenith_shape = float(atmos.sky_radiance_shape(np.array([0.0, 0.0, 1.0]), sun, sky_type))
+            if len(self._zenith) >= 256:  # an hour has ~50 light nodes
+                self._zenith.clear()
+            self._zenith[key] = zenith_shape
         if sky_type not in self._tables:
             self._tables[sky_type] = _sky_tables(sky_type)
         out = np.empty(len(ids))
