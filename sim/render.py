@@ -446,12 +446,27 @@ def _baked_background(scan: _Scan, ctx: RenderContext, hits, h, dirs, line: int)
     computed once per node and process (``TexelStore.node_weights``), the same bits whoever computes it."""
     geo, store = scan.texels
     tracer = scan.world.tracer
-    tex = geo.texels_of(store, hits.face[h], hits.point[h], dirs[h], hits.t[h],
-                        lambda new: tracer.first_materials(*geo.rays(new)))
+    tex = geo.texels_of(store, hits.face, hits.point, dirs, hits.t, lambda new: tracer.first_materials(*geo.rays(new)),
+                        at=h)
     node = (line // LIGHT_NODE_LINES) * LIGHT_NODE_LINES
     weight = store.node_weights(node, tex.refs, lambda sel: geo.sky_weights(tex.ids[sel], tex.materials[sel],
                                                                            scan.to_sun[node], ctx.atmosphere.sky_type))
-    return (tex.materials < 0).mean(axis=1)[tex.row], weight[tex.row], tex.materials, tex.row
+    F, w = np.empty(len(h)), np.empty(len(h))
+    _per_hit(tex.materials, weight, tex.row, F, w)
+    return F, w, tex.materials, tex.row
+
+
+@njit(cache=True, nogil=True)
+def _per_hit(materials, weight, row, F, w):
+    """Each hit's F (its texel's share of sky rays, ``(materials < 0).mean(axis=1)``: the same bits) and weight."""
+    k = materials.shape[1]
+    sky = np.zeros(materials.shape[0])
+    for u in range(materials.shape[0]):
+        for j in range(k):
+            sky[u] += materials[u, j] < 0
+    for i in range(row.shape[0]):
+        F[i] = sky[row[i]] / k
+        w[i] = weight[row[i]]
 
 
 @njit(cache=True, nogil=True)

@@ -180,19 +180,21 @@ def _search_block(top, t):
 
 
 @njit(cache=True, nogil=True)
-def _resolve_texels(todo, face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, refine_sky, max_refine,
+def _resolve_texels(todo, at, face, P, D, rng_m, down, size_per_m, faces, V, fn, edge, refine_sky, max_refine,
                     ids_a, top_a, rows_a, sky_a, ids_b, rows_b, mat_b, tex, ref):
-    """For each hit ``todo[i]``: its texel (refined while dark, ``TexelGeometry.texels_of``) and where the
-    texel's rays are: ``ref`` a loaded row (>= 0; ``rows_a`` empty: the row is the id's index), a row of ``mat_b``
-    (-2 - row), or -1 where the store lacks the texel (``tex`` then holds it, to be cast; ``down`` keeps how far
-    the hit was refined). ``sky_a``: each loaded row's sky rays."""
+    """For each hit ``i = todo[q]`` (the ray ``at[i]`` of ``face``, ``P``, ``D``, ``rng_m``): its texel (refined
+    while dark, ``TexelGeometry.texels_of``) and where the texel's rays are: ``ref`` a loaded row (>= 0; ``rows_a``
+    empty: the row is the id's index), a row of ``mat_b`` (-2 - row), or -1 where the store lacks the texel
+    (``tex`` then holds it, to be cast; ``down`` keeps how far the hit was refined). ``sky_a``: each loaded row's
+    sky rays."""
     k = mat_b.shape[1]
     last_t, last_r = np.int64(-1), np.int64(-1)
     for q in range(todo.shape[0]):
         i = todo[q]
-        f = face[i]
+        a = at[i]
+        f = face[a]
         while True:
-            t = _texel_id(f, P[i], D[i], rng_m[i], down[i], size_per_m, faces, V, fn, edge)
+            t = _texel_id(f, P[a], D[a], rng_m[a], down[i], size_per_m, faces, V, fn, edge)
             # Neighbouring sub-samples mostly share a texel: one search for a run of them.
             if t != last_t:
                 j = _search_indexed(ids_a, top_a, t)
@@ -249,6 +251,17 @@ def _distinct_texels(tex, ref):
     for i in range(n):
         row[i] = inv[run[i]]
     return uniq[:u + 1], row, ref_u[:u + 1]
+
+
+@njit(cache=True, nogil=True)
+def _gather_rows(mat, buf, ref, out):
+    """``out[i]`` = row ``ref[i]`` of ``mat`` (>= 0), else row ``-2 - ref[i]`` of ``buf``."""
+    for i in range(ref.shape[0]):
+        r = ref[i]
+        if r >= 0:
+            out[i] = mat[r]
+        else:
+            out[i] = buf[-2 - r]
 
 
 @njit(cache=True, nogil=True)
@@ -491,8 +504,9 @@ class TexelGeometry:
                    self.size_per_m, self.F, self.V, self.fn, self.edge, out)
         return out
 
-    def texels_of(self, store: "TexelStore", face, points, directions, range_m, cast):
-        """The hits' texels (``HitTexels``).
+    def texels_of(self, store: "TexelStore", face, points, directions, range_m, cast, at=None):
+        """The texels of the hits ``at`` (indices into the per-ray ``face``, ``points``, ``directions`` and
+        ``range_m``; None: every one is a hit), as ``HitTexels``.
 
         A texel whose centroid sees almost no sky (F < ``REFINE_SKY_VIEW``) may hold it only because its
         centroid lies under or inside something its hits are beside (the ground under a tarp's or a box's
@@ -502,13 +516,14 @@ class TexelGeometry:
         face = np.ascontiguousarray(face, np.int64)
         P, D = np.ascontiguousarray(points, np.float64), np.ascontiguousarray(directions, np.float64)
         rng_m = np.ascontiguousarray(range_m, np.float64)
-        n = len(face)
+        at = np.arange(len(face)) if at is None else np.ascontiguousarray(at, np.int64)
+        n = len(at)
         down, tex, ref = np.zeros(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
         todo = np.arange(n)
         # Each round resolves every hit as far as the store allows; the texels it lacks are cast (at once,
         # as one batch) and their hits resume where they stopped.
         while len(todo):
-            _resolve_texels(todo, face, P, D, rng_m, down, self.size_per_m, self.F, self.V, self.fn, self.edge,
+            _resolve_texels(todo, at, face, P, D, rng_m, down, self.size_per_m, self.F, self.V, self.fn, self.edge,
                             REFINE_SKY_VIEW, MAX_REFINE, *store.tables(), tex, ref)
             todo = todo[ref[todo] == -1]
             if len(todo):
@@ -720,9 +735,7 @@ class TexelStore:
     def rows_of(self, ref: np.ndarray) -> np.ndarray:
         """The ``(n, rays)`` materials of references into ``tables()`` (>= 0: loaded row, else -2 - new row)."""
         out = np.empty((len(ref), self.rays), np.int8)
-        old = ref >= 0
-        out[old] = self.mat[ref[old]]
-        out[~old] = self._mine.buf[-2 - ref[~old]]
+        _gather_rows(self.mat, self._mine.buf, np.ascontiguousarray(ref, np.int64), out)
         return out
 
     def node_weights(self, node: int, refs: np.ndarray, compute) -> np.ndarray:
