@@ -86,8 +86,8 @@ def full_context(start_utc=START_UTC, sky_bake: SkyBake | None = None) -> Render
     return RenderContext(instrument=inst, site=site, mount=mount, poses=tuple(mount_pose(a, mount) for a in angles),
                          times_utc=times, shutter_closed=closed,
                          atmosphere=Atmosphere(pressure_hpa=1013.25, temperature_c=22.0, relative_humidity_pct=60.0),
-                         world=SceneWorld(load(config_path("scenes", "microscene.toml"), SceneConfig),
-                                          cache_dir=None if sky_bake is None else sky_bake.directory),
+                         world=SceneWorld.for_bake(load(config_path("scenes", "microscene.toml"), SceneConfig),
+                                                   sky_bake),
                          sky_bake=sky_bake)
 
 

@@ -144,8 +144,7 @@ def build_context(rec: Record, *, seed: int | None = None, world=None, effects: 
     bias = np.asarray(raw[start_dark], float).mean(axis=(0, 1))
     if seed is None:
         seed = int(rec.manifest["start"].get("seed", 0))
-    # With the sky cache, the built scene is kept in the site's cache folder too.
-    world = world or SceneWorld(scene_config(rec), cache_dir=None if sky_bake is None else sky_bake.directory)
+    world = world or SceneWorld.for_bake(scene_config(rec), sky_bake)
     return RenderContext(instrument=inst, site=site, mount=mount, poses=poses, times_utc=times, shutter_closed=closed,
                          atmosphere=atm, world=world, seed=seed,
                          effects=effects or SensorEffects(noise_source="dark"), sky_rays=sky_rays,

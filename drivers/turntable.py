@@ -242,12 +242,12 @@ class ZaberTurntable(Turntable):
             raw = port.readline()
             if not raw.endswith(b"\n"):
                 raise DeviceTimeout(DEVICE, f"no complete reply to {line.strip()!r} in {t} s", raw=raw or None)
-            if first and not raw.startswith((b"@", b"!", b"#")) and _TAIL.fullmatch(raw):
+            tail = first and not raw.startswith((b"@", b"!", b"#")) and _TAIL.fullmatch(raw)
+            first = False
+            if tail:
                 # The rest of a late reply whose start the input reset discarded (a reply's own characters,
                 # no '@'): skipped, where a garbled reply (bytes no reply holds) is still one to report.
-                first = False
                 continue
-            first = False
             if not raw.startswith((b"!", b"#")) and (mid is None or _reply_id(raw) in (mid, None)):
                 # a line that does not parse is returned too: parse_reply says what is wrong
                 return raw, Exchange(t_write, time.monotonic(), len(line), len(raw))

@@ -114,6 +114,11 @@ class SceneWorld:
     #: built every time.
     cache_dir: str | None = None
 
+    @classmethod
+    def for_bake(cls, scene, sky_bake: SkyBake | None) -> "SceneWorld":
+        """The scene of a render with ``sky_bake``: kept in the sky cache's folder (none without a bake)."""
+        return cls(scene, cache_dir=None if sky_bake is None else sky_bake.directory)
+
     def _scene(self):
         from sim.scene.build import build_scene
         from sim.scene.store import cached_scene
