@@ -185,13 +185,19 @@ def test_an_unreadable_pack_is_reported_in_one_line_and_cast_again(context, tmp_
     first = render_lines(ctx, range(LINES))
     pack = render.pack_texels(ctx)
     (pack / "mat.npy").write_bytes((pack / "mat.npy").read_bytes()[:200])   # cut short
+    _same(first, _rendered_again_reporting(ctx, pack, capsys))
+    assert not pack.exists() and len(list((tmp_path / "cache").rglob("texels-*.npz"))) == 1   # cast again
+
+
+def _rendered_again_reporting(ctx, broken, capsys) -> dict:
+    """A fresh worker's render of every line, after checking it said in one line that ``broken`` is unreadable."""
     capsys.readouterr()
     _fresh_worker()
     again = render_lines(ctx, range(LINES))
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("sky cache: ") and "unreadable" in err[0] and str(pack) in err[0]
-    _same(first, again)
-    assert not pack.exists() and len(list((tmp_path / "cache").rglob("texels-*.npz"))) == 1   # cast again
+    assert len(err) == 1 and err[0].startswith("sky cache: ") and "unreadable" in err[0] and str(broken) in err[0]
+    return again
+
 
 @pytest.mark.timeout(180)
 def test_a_dask_local_cluster_with_the_cache_equals_the_local_render(context, tmp_path):
@@ -216,12 +222,7 @@ def test_an_unreadable_cache_file_is_reported_in_one_line_and_cast_again(context
     first = render_lines(ctx, range(LINES))
     (shard,) = (tmp_path / "cache").rglob("texels-*.npz")
     shard.write_bytes(b"PK\x03\x04 not a zip archive")
-    capsys.readouterr()
-    _fresh_worker()
-    again = render_lines(ctx, range(LINES))
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("sky cache: ") and "unreadable" in err[0] and str(shard) in err[0]
-    _same(first, again)
+    _same(first, _rendered_again_reporting(ctx, shard, capsys))
     assert len(list((tmp_path / "cache").rglob("texels-*.npz"))) == 1   # rebuilt
 
 
