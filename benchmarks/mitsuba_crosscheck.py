@@ -150,7 +150,7 @@ def surface_radiance_cached(tracer, r_mat, hits, sun, directions, texel_rad):
     store = TexelStore(scene_key(tracer.scene, texel_rad, bake), bake.rays, None)
     tex = geo.texels_of(store, hits.face, hits.point, directions, hits.t,
                         lambda new: tracer.first_materials(*geo.rays(new)))
-    F = (tex.materials < 0).mean(axis=1)[tex.row]
+    F = tex.sky[tex.row] / bake.rays
     vis = tracer.sun_visibility(hits.point, hits.normal, sun)
     cos = hits.normal.astype(float) @ sun
     return radiance(r_mat[hits.material][:, None], cos, vis, F, [E_SUN], [np.pi * L_SKY])[:, 0]

@@ -280,7 +280,11 @@ def material_table(names, wavelength_nm=MODEL_WAVELENGTH_NM,
 def family_curve(material: Material, z, wavelength_nm=MODEL_WAVELENGTH_NM) -> np.ndarray:
     """Synthetic family curves mean + z std ``(..., W)`` for z-scores ``z`` ``(...)``, clipped to [0, 1]."""
     fam = material.family_at(wavelength_nm)
-    mean, std = fam.mean(axis=0), fam.std(axis=0)
+    return clipped_curve(fam.mean(axis=0), fam.std(axis=0), z)
+
+
+def clipped_curve(mean, std, z) -> np.ndarray:
+    """``family_curve`` of a family's mean and std curves ``(W,)``: mean + z std ``(..., W)``, clipped to [0, 1]."""
     return np.clip(mean + np.asarray(z, float)[..., None] * std, 0.0, 1.0)
 
 

@@ -70,7 +70,7 @@ from numba import njit
 
 from sim import atmosphere as atmos
 from sim.instrument import Instrument
-from sim.materials import MATERIALS, Material, MaterialTable, material_table
+from sim.materials import MATERIALS, Material, MaterialTable, clipped_curve, material_table
 from sim.pose import Mount, Pose
 from sim.radiometry import MODEL_WAVELENGTH_NM, band_matrix, tabulated_response, ward_lobe
 from sim.sensor import (STREAM_SKY, STREAM_SUBPIXEL, SensorEffects, apply_psf, dark_lines, line_noise, line_rng,
@@ -457,18 +457,14 @@ def _baked_background(scan: _Scan, ctx: RenderContext, hits, h, dirs, line: int)
     weight = store.node_weights(node, tex.refs, lambda sel: geo.sky_weights(tex.ids[sel], tex.materials[sel],
                                                                            scan.to_sun[node], ctx.atmosphere.sky_type))
     F, w = np.empty(len(h)), np.empty(len(h))
-    _per_hit(tex.materials, weight, tex.row, F, w)
+    _per_hit(tex.sky, tex.materials.shape[1], weight, tex.row, F, w)
     return F, w, tex.materials, tex.row
 
 
 @njit(cache=True, nogil=True)
-def _per_hit(materials, weight, row, F, w):
-    """Each hit's F (its texel's share of sky rays, ``(materials < 0).mean(axis=1)``: the same bits) and weight."""
-    k = materials.shape[1]
-    sky = np.zeros(materials.shape[0])
-    for u in range(materials.shape[0]):
-        for j in range(k):
-            sky[u] += materials[u, j] < 0
+def _per_hit(sky, k, weight, row, F, w):
+    """Each hit's F (its texel's share of its ``k`` rays that met the sky, as ``(materials < 0).mean(axis=1)``
+    gives it) and weight."""
     for i in range(row.shape[0]):
         F[i] = sky[row[i]] / k
         w[i] = weight[row[i]]
@@ -792,7 +788,7 @@ def _clipped_rows(scan: _Scan, irr: atmos.SolarIrradiance, mat, z, bg_mat, range
     r = np.zeros((len(mat), table.wavelength_nm.size))
     for j in np.unique(mat):
         sel = mat == j
-        r[sel] = np.clip(scan.basis[nm + j] + z[sel][:, None] * scan.basis[2 * nm + j], 0.0, 1.0)
+        r[sel] = clipped_curve(scan.basis[nm + j], scan.basis[2 * nm + j], z[sel])
     r *= scan.path.transmission(range_m)
     counts = np.zeros((len(mat), len(table.names)))
     rows, cols = np.nonzero(bg_mat >= 0)
@@ -918,7 +914,6 @@ def render_lines_to(context: RenderContext, line_indices, sink) -> None:
         scan.texels[1].flush()  # this call's new texels, one shard for the next hour
 
 
-
 def pack_texels(context: RenderContext) -> Path | None:
     """Merge the site cache's texel files (what this hour cast and what it read) into one pack for the next
     hours (``sim.sky_cache.TexelStore.pack``); None without a cache folder, or with nothing to merge."""
@@ -927,6 +922,7 @@ def pack_texels(context: RenderContext) -> Path | None:
         return None
     _, key = _texel_geometry(_cached("world", context.world, context.world.build), context)
     return TexelStore(key, bake.rays, bake.directory).pack()
+
 
 # --- counts ------------------------------------------------------------------------------------------------------
 

@@ -254,14 +254,20 @@ def _distinct_texels(tex, ref):
 
 
 @njit(cache=True, nogil=True)
-def _gather_rows(mat, buf, ref, out):
-    """``out[i]`` = row ``ref[i]`` of ``mat`` (>= 0), else row ``-2 - ref[i]`` of ``buf``."""
+def _gather_rows(mat, sky, buf, ref, out, sky_out):
+    """``out[i]`` = row ``ref[i]`` of ``mat`` and ``sky_out[i]`` its ``sky`` count (>= 0), else row ``-2 - ref[i]``
+    of ``buf`` and the rays of it that met the sky."""
     for i in range(ref.shape[0]):
         r = ref[i]
         if r >= 0:
             out[i] = mat[r]
+            sky_out[i] = sky[r]
         else:
             out[i] = buf[-2 - r]
+            n = 0
+            for j in range(buf.shape[1]):
+                n += buf[-2 - r, j] < 0
+            sky_out[i] = n
 
 
 @njit(cache=True, nogil=True)
@@ -477,6 +483,7 @@ class HitTexels:
     ids: np.ndarray        # (u,) sorted unique texel ids
     row: np.ndarray        # (n,) each hit's row of ``ids``
     materials: np.ndarray  # (u, rays) int8: what each texel's rays met (-1 sky)
+    sky: np.ndarray        # (u,) uint8: how many of them met the sky
     refs: np.ndarray       # (u,) where the store keeps each (``TexelStore.tables``: >= 0 a loaded row, else new)
 
 
@@ -530,7 +537,7 @@ class TexelGeometry:
                 new = np.unique(tex[todo])
                 store.add(new, cast(new))
         uniq, row, ref_u = _distinct_texels(tex, ref)
-        return HitTexels(uniq, row, store.rows_of(ref_u), ref_u)
+        return HitTexels(uniq, row, *store.rows_of(ref_u), ref_u)
 
     def rays(self, ids) -> tuple[np.ndarray, np.ndarray]:
         """Origins and unit directions (float32, texel-major, ``rays`` per texel) of the texels' rays."""
@@ -732,11 +739,12 @@ class TexelStore:
         """Each loaded id's row of ``mat``."""
         return self.rows if len(self.rows) else np.arange(len(self.ids))
 
-    def rows_of(self, ref: np.ndarray) -> np.ndarray:
-        """The ``(n, rays)`` materials of references into ``tables()`` (>= 0: loaded row, else -2 - new row)."""
-        out = np.empty((len(ref), self.rays), np.int8)
-        _gather_rows(self.mat, self._mine.buf, np.ascontiguousarray(ref, np.int64), out)
-        return out
+    def rows_of(self, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ``(n, rays)`` materials and ``(n,)`` sky counts of references into ``tables()`` (>= 0: loaded row,
+        else -2 - new row)."""
+        out, sky = np.empty((len(ref), self.rays), np.int8), np.empty(len(ref), np.uint8)
+        _gather_rows(self.mat, self.sky, self._mine.buf, np.ascontiguousarray(ref, np.int64), out, sky)
+        return out, sky
 
     def node_weights(self, node: int, refs: np.ndarray, compute) -> np.ndarray:
         """Sky weights of the texels ``refs`` at the sun of light node ``node``: a loaded row's is kept for the
