@@ -29,6 +29,7 @@ from pathlib import Path
 
 # This folder holds drivers.py and validation.py, which would shadow the packages: drop it from the path.
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.append(str(Path(__file__).resolve().parent))  # last: for peak_memory, after every package
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
@@ -40,10 +41,11 @@ from controller.collection import collect, truth
 
 from controller import demo
 
-from controller.processing import queue as processing  # noqa: E402
+from controller.processing import queue  # noqa: E402
 from controller.config import config_path  # noqa: E402
+from peak_memory import PeakMemory  # noqa: E402
 
-STAGES = ("collect", *processing.STEPS)
+STAGES = ("collect", *queue.STEPS)
 
 
 #: How long the launcher may wait for the spectrometer emulator's truth world: the full panorama's pre-render
@@ -100,7 +102,7 @@ def timed_steps(seed: int, workers: int, log, times: dict[str, float]) -> dict:
                 log(f"{name}: {times[name]:.1f} s")
         return run
 
-    return {name: timed(name, fn) for name, fn in processing.step_functions(seed, workers, log).items()}
+    return {name: timed(name, fn) for name, fn in queue.step_functions(seed, workers, log).items()}
 
 
 def main() -> int:
@@ -117,12 +119,15 @@ def main() -> int:
     log = demo.Progress(len(STAGES)).say
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = args.keep or Path(tmp)
-        record, wall, prerender = timed_collection(args, run_dir)
+        with PeakMemory() as collect_mem:
+            record, wall, prerender = timed_collection(args, run_dir)
         log(f"collect: {wall:.1f} s (truth pre-render {prerender:.1f} s): {record}")
         times: dict[str, float] = {"collect": wall - prerender}
-        if not processing.process(record, seed=args.seed, workers=args.workers, log=log,
-                                  steps=timed_steps(args.seed, args.workers, log, times)):
-            print(f"cycle: processing failed; see {record / processing.JOURNAL}", file=sys.stderr)
+        with PeakMemory() as process_mem:
+            ok = queue.process(record, seed=args.seed, workers=args.workers, log=log,
+                               steps=timed_steps(args.seed, args.workers, log, times))
+        if not ok:
+            print(f"cycle: processing failed; see {record / queue.JOURNAL}", file=sys.stderr)
             return 1
     print(f"size={'quick' if args.quick else 'full'}")
     print(f"workers={args.workers}")
@@ -130,6 +135,10 @@ def main() -> int:
     print(f"truth_prerender_s={prerender:.1f}")
     for name in STAGES:
         print(f"{name}_s={times[name]:.1f}")
+    # Summed over this process and its children (the emulators while collecting, workers while processing).
+    print(f"collect_peak_rss_gb={collect_mem.peak / 1e9:.2f}")
+    print(f"processing_peak_rss_gb={process_mem.peak / 1e9:.2f}")
+    print(f"peak_rss_gb={max(collect_mem.peak, process_mem.peak) / 1e9:.2f}")
     print(f"hour_total_s={sum(times[n] for n in STAGES):.1f}")
     return 0
 

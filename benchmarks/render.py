@@ -38,22 +38,20 @@ import sys
 # Run as a script, this folder comes first on sys.path, where another benchmark's name can shadow a package
 # (a benchmarks/coverage.py hid the coverage package that numba imports): this script imports nothing from it.
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+sys.path.append(os.path.dirname(os.path.abspath(__file__)))  # last: for peak_memory, after every package
 
 # One BLAS thread in this process, as distributed gives its workers: on 2 shared cores OpenBLAS's threads spin
 # against the other work, and the counts stage (correlated noise) ran 13x slower with them (7 s -> 95 s).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import contextlib  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 from dataclasses import replace  # noqa: E402
 import tempfile  # noqa: E402
-import threading  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-import psutil  # noqa: E402
 
 from controller.collection.collection_config import CollectionConfig  # noqa: E402
 from controller.config import config_path, load  # noqa: E402
@@ -65,6 +63,7 @@ from sim.render import RenderContext, SceneWorld, _scan, _trace_line, counts_lin
 from sim.scene.config import SceneConfig  # noqa: E402
 from sim.site import Site  # noqa: E402
 from sim.sky_cache import SkyBake  # noqa: E402
+from peak_memory import PeakMemory  # noqa: E402
 
 START_UTC = np.datetime64("2003-08-28T14:00:00", "ns")  # 10:00 EDT, the thesis's collection
 WORKERS = 2
@@ -89,37 +88,6 @@ def full_context(start_utc=START_UTC, sky_bake: SkyBake | None = None) -> Render
                          world=SceneWorld.for_bake(load(config_path("scenes", "microscene.toml"), SceneConfig),
                                                    sky_bake),
                          sky_bake=sky_bake)
-
-
-class PeakMemory:
-    """Peak of the summed resident memory of this process and all its descendants, sampled every 0.1 s."""
-
-    def __init__(self):
-        self.peak = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _sample(self) -> int:
-        me = psutil.Process()
-        total = me.memory_info().rss
-        for child in me.children(recursive=True):
-            with contextlib.suppress(psutil.Error):  # a child that ended meanwhile
-                total += child.memory_info().rss
-        return total
-
-    def _run(self):
-        while not self._stop.is_set():
-            self.peak = max(self.peak, self._sample())
-            self._stop.wait(0.1)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, self._sample())
 
 
 def one_hour(hour: int, cache: str) -> None:

@@ -31,6 +31,7 @@ is left for the loop to report as unexplained).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -366,6 +367,11 @@ def material_weight(ctx: Context, material) -> np.ndarray:
     return w
 
 
+#: Materials' blurred light kept per context: one for each thread that fits a material's change beside another.
+MATERIAL_LIGHTS_KEPT = 2
+_DERIVED_LOCK = threading.Lock()
+
+
 def _material_scale(x, p, ctx, sl, to_rad, from_rad):
     """With the model's pre-PSF radiance: ``x + (f - 1) PSF(w L)``, the material's own light scaled and blurred
     as the model's was (exact but for the path radiance in front of it, which does not scale). Without it:
@@ -374,14 +380,17 @@ def _material_scale(x, p, ctx, sl, to_rad, from_rad):
         w = material_weight(ctx, p["material"])[sl]
         return x * (1.0 + (p["factor"] - 1.0) * w)[:, :, None]
     key = ("material_light", ctx.material_index(p["material"]), sl.start, sl.stop)
-    own = ctx._derived.get(key)
+    with _DERIVED_LOCK:
+        own = ctx._derived.get(key)
     if own is None:  # the fit asks for it at every trial factor: blurred once
         own = material_weight(ctx, p["material"])[sl][:, :, None] * np.asarray(ctx.scene_radiance[sl], float)
         if ctx.psf_px is not None:
             from sim.sensor import apply_psf
 
             own = apply_psf(own, *ctx.psf_px)
-        ctx._derived = {key: own}  # one material at a time: a cube each
+        with _DERIVED_LOCK:  # a cube each: the latest few only
+            kept = list(ctx._derived.items())[-(MATERIAL_LIGHTS_KEPT - 1):] if MATERIAL_LIGHTS_KEPT > 1 else []
+            ctx._derived = {**dict(kept), key: own}
     return x + from_rad((p["factor"] - 1.0) * own)
 
 
@@ -435,38 +444,47 @@ def apply(name: str, params: Mapping, cube: np.ndarray, ctx: Context, *, domain:
     ``domain``: ``"counts"`` (raw counts with the bias) or ``"radiance"``.
     Deterministic in ``params``; only ``noise`` draws, from ``rng``.
     """
+    return _apply_to(name, params, np.array(cube, np.float64), ctx, domain, rng)
+
+
+def _apply_to(name: str, params: Mapping, out: np.ndarray, ctx: Context, domain: str, rng) -> np.ndarray:
+    """:func:`apply` on ``out`` (float64, owned by the caller), changed in place and returned: a chain of
+    effects (:func:`apply_all`) copies its cube once, not once an effect."""
     p = check_params(name, params)
     if domain not in DOMAINS:
         raise ValueError(f"domain: {domain!r} is not one of {DOMAINS}")
     spec = EFFECTS[name]
-    cube = np.asarray(cube, np.float64)
-    if cube.ndim != 3 or cube.shape[0] != len(ctx.shutter_closed) or cube.shape[2] != len(ctx.wavelength_nm):
-        raise ValueError(f"cube: shape {cube.shape} does not match {len(ctx.shutter_closed)} lines and "
+    if out.ndim != 3 or out.shape[0] != len(ctx.shutter_closed) or out.shape[2] != len(ctx.wavelength_nm):
+        raise ValueError(f"cube: shape {out.shape} does not match {len(ctx.shutter_closed)} lines and "
                          f"{len(ctx.wavelength_nm)} bands of the context")
     if spec.stage == "counts" and domain != "counts":
         raise ValueError(f"{name}: acts on raw counts; apply it with domain='counts'")
     if name == "stray_light":
-        out = cube.copy()
         out[_open_lines(ctx)] += spectral_values(p, "counts", ctx.wavelength_nm, ctx.span_nm)
         return out
     if name == "dark_drift":
         c0, c1 = _dark_centres(ctx)
         t = (ctx.lines - c0) / (c1 - c0)
         a, b = (spectral_values(p, k, ctx.wavelength_nm, ctx.span_nm) for k in ("start", "end"))
-        return cube + (a + t[:, None] * (b - a))[:, None, :]
-    bias = (np.broadcast_to(ctx.bias_cube(cube.shape[0]), (cube.shape[0], 1, cube.shape[2]))
-            if domain == "counts" else np.zeros((cube.shape[0], 1, 1)))
+        out += (a + t[:, None] * (b - a))[:, None, :]
+        return out
+    bias = (np.broadcast_to(ctx.bias_cube(out.shape[0]), (out.shape[0], 1, out.shape[2]))
+            if domain == "counts" else np.zeros((out.shape[0], 1, 1)))
     if name == "gain":
-        return bias + (1.0 + spectral_values(p, "error", ctx.wavelength_nm, ctx.span_nm)) * (cube - bias)
+        out -= bias
+        out *= 1.0 + spectral_values(p, "error", ctx.wavelength_nm, ctx.span_nm)
+        out += bias
+        return out
     if name == "noise":
         if p["scale"] == 1.0:
-            return cube.copy()
+            return out
         if rng is None or ctx.noise_covariance is None:
             raise ValueError("noise: needs rng and ctx.noise_covariance")
-        return cube + correlated_noise(cube.shape, (p["scale"] ** 2 - 1.0) * ctx.noise_covariance, rng)
+        out += correlated_noise(out.shape, (p["scale"] ** 2 - 1.0) * ctx.noise_covariance, rng)
+        return out
     sl = ctx.open_lines
     bias_open = bias[sl]
-    signal = cube[sl] - bias_open
+    signal = out[sl] - bias_open
     if name in _SIGNAL_OPS:
         new = _SIGNAL_OPS[name](signal, p, ctx, sl)
     else:
@@ -481,8 +499,7 @@ def apply(name: str, params: Mapping, cube: np.ndarray, ctx: Context, *, domain:
                 return r
             from_rad = to_rad
         new = _RADIANCE_OPS[name](signal, p, ctx, sl, to_rad, from_rad)
-    out = cube.copy()
-    out[sl] = new + bias_open
+    np.add(new, bias_open, out=out[sl])
     return out
 
 
@@ -495,7 +512,7 @@ def apply_all(effects, cube: np.ndarray, ctx: Context, *, domain: str = "counts"
             raise ValueError(f"effect: {name!r} is not one of {', '.join(EFFECTS)}")
     out = np.array(cube, np.float64)  # a copy even with no effects: callers may write to it
     for name, params in sorted(effects, key=lambda e: ORDER.index(e[0])):
-        out = apply(name, params, out, ctx, domain=domain, rng=rng)
+        out = _apply_to(name, params, out, ctx, domain, rng)
     return out
 
 

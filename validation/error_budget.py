@@ -40,6 +40,28 @@ def unsaturated(measured: np.ndarray, synthetic: np.ndarray, bit_depth: int) -> 
     return ~ndimage.binary_dilation(clipped, iterations=SATURATION_MARGIN_PX) if clipped.any() else ~clipped
 
 
+def scene_pixels(material: np.ndarray, shutter_closed: np.ndarray) -> np.ndarray:
+    """``(lines, samples)`` pixels of the dark lines (what the bias, noise and stray light are told from) and of
+    the open ones whose twin sees a surface of the scene (its truth image's material >= 0), not the sky. The sky's radiance is the atmosphere model's (its angular shape and the turbidity fitted to the
+    measured radiation), which no effect of the library describes: the full panorama looks above the horizon
+    over a tenth of its pixels, and a fraction of a percent of sky light there would be fitted as a gain."""
+    return (np.asarray(material) >= 0) | np.asarray(shutter_closed, bool)[:, None]
+
+
+def sky_residual(measured: np.ndarray, synthetic: np.ndarray, material: np.ndarray, valid: np.ndarray,
+                 open_lines: np.ndarray, bbl: np.ndarray) -> dict:
+    """What the pixels left out as sky say: how many, how many of them unsaturated, and the measured over the
+    twin's mean radiance over those, per good band (None where no sky is seen)."""
+    sky = ~scene_pixels(material, ~np.asarray(open_lines, bool))
+    ok = sky & np.asarray(valid, bool)
+    out = {"sky_px": int(sky.sum()), "unsaturated_px": int(ok.sum()), "ratio_by_band": None}
+    if ok.any():
+        m = np.asarray(measured)[ok][:, bbl].astype(np.float64).mean(axis=0)
+        s = np.asarray(synthetic)[ok][:, bbl].astype(np.float64).mean(axis=0)
+        out["ratio_by_band"] = (m / np.where(s != 0, s, np.nan)).tolist()
+    return out
+
+
 @dataclass(frozen=True)
 class SamplingError:
     """The twin's own Monte-Carlo sampling error, measured by renders with other draws.
@@ -55,26 +77,41 @@ class SamplingError:
     p90_over_noise: float
 
 
+#: Open lines of the draws taken at a time: the deviations of every draw are made in float64 one block at a time.
+SAMPLING_BLOCK_LINES = 64
+
+
 def sampling_error(draws: list[np.ndarray], open_lines: np.ndarray, image_shape: tuple[int, int],
                    gain: np.ndarray, bbl: np.ndarray, noise_covariance: np.ndarray) -> SamplingError:
     """The sampling error of one render from k + 1 renders of the open lines with other draws
-    (``draws``: each ``(open lines, samples, bands)`` [W m-2 sr-1 um-1], as the counts see them).
+    (``draws``: each ``(open lines, samples, bands)`` [W m-2 sr-1 um-1], as the counts see them; float32 will do).
 
     The spread of the draws at a pixel is one render's sampling variance, which the residual against the world
     carries beyond the noise (the world itself is not sampled); its band shape is the difference of
     neighbouring materials' spectra, nothing like the noise's."""
-    stack = np.stack(draws)
-    dev_rad = (stack - stack.mean(axis=0)) * np.sqrt(len(draws) / (len(draws) - 1))  # one render's error each
-    e = dev_rad / np.asarray(gain, float)                                              # [counts]
-    flat = e.reshape(-1, e.shape[-1])
-    shape = flat.T @ flat / len(flat)
+    k = len(draws)
+    g = np.asarray(gain, float)
+    n_open, bands = draws[0].shape[0], draws[0].shape[-1]
+    shape = np.zeros((bands, bands))
+    v_open = np.zeros(draws[0].shape[:2])
+    floor_sum, count = 0.0, 0
+    for lo in range(0, n_open, SAMPLING_BLOCK_LINES):
+        stack = np.stack([np.asarray(d[lo:lo + SAMPLING_BLOCK_LINES], np.float64) for d in draws])
+        dev_rad = (stack - stack.mean(axis=0)) * np.sqrt(k / (k - 1))  # one render's error each
+        e = dev_rad / g                                                 # [counts]
+        flat = e.reshape(-1, bands)
+        shape += flat.T @ flat
+        v_open[lo:lo + SAMPLING_BLOCK_LINES] = (e[..., bbl] ** 2).mean(axis=(0, 3))
+        floor_sum += float((dev_rad[..., bbl] ** 2).sum())
+        count += dev_rad[..., bbl].size
+    shape /= k * v_open.size
     unit = float(np.diag(shape)[bbl].mean())
     v = np.zeros(image_shape)
-    v[open_lines] = (e[..., bbl] ** 2).mean(axis=(0, 3))
+    v[open_lines] = v_open
     # Still few draws a pixel: pool over the pixel's neighbours too (edges share their fate).
     v = ndimage.uniform_filter(v, size=3)
     noise = float(np.diag(noise_covariance)[bbl].mean())
-    return SamplingError(v, shape / max(unit, 1e-12), float(np.mean(dev_rad[..., bbl] ** 2)),
+    return SamplingError(v, shape / max(unit, 1e-12), floor_sum / max(count, 1),
                          float(np.median(v[open_lines]) / noise), float(np.percentile(v[open_lines], 90) / noise))
 
 

@@ -34,7 +34,8 @@ from sim.dark_lines import dark_regions
 from validation.attribution import Relevance, SearchSettings
 from validation.thresholds import LoopThresholds, is_negligible
 from validation.findings import Finding, LoopResult
-from validation.error_budget import SamplingError, error_floor, radiance_error, sampling_error, unsaturated
+from validation.error_budget import (SamplingError, error_floor, radiance_error, sampling_error, scene_pixels,
+                                     sky_residual, unsaturated)
 
 
 def thresholds() -> LoopThresholds:
@@ -109,7 +110,7 @@ def sampling_variance(record: Path, model_ctx, r1, bbl: np.ndarray, log, resampl
     neighbouring materials' spectra, nothing like the noise's."""
     inst = model_ctx.instrument
     o = ~np.asarray(model_ctx.shutter_closed, bool)
-    draws = [_blurred(model_ctx, np.asarray(r1, np.float64)[o])]
+    draws = [_blurred(model_ctx, np.asarray(r1, np.float32)[o])]
     log(f"loop: re-rendering the twin {resamples} x with other sampling draws, to know the model's sampling noise")
     for j in range(1, resamples + 1):
         draws.append(_blurred(model_ctx, _rerender(record, model_ctx, model_ctx.seed + 100_003 * j)[o]))
@@ -117,7 +118,7 @@ def sampling_variance(record: Path, model_ctx, r1, bbl: np.ndarray, log, resampl
 
 
 def _rerender(record: Path, model_ctx, seed: int) -> np.ndarray:
-    """The twin's radiance rendered again with the draws of another seed."""
+    """The twin's radiance [float32, as written] rendered again with the draws of another seed."""
     import dataclasses
     import os
 
@@ -127,13 +128,13 @@ def _rerender(record: Path, model_ctx, seed: int) -> np.ndarray:
     shutil.rmtree(tmp, ignore_errors=True)
     render.render_to(tmp, dataclasses.replace(model_ctx, seed=seed), workers=os.cpu_count() or 1)
     try:
-        return np.asarray(envi.open_cube(tmp / "radiance.hdr"), np.float64)
+        return np.array(envi.open_cube(tmp / "radiance.hdr"), np.float32)  # as stored; a copy, before the rmtree
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _blurred(model_ctx, radiance: np.ndarray) -> np.ndarray:
-    """The open lines' radiance through the model's PSF, as its counts see it."""
+    """The open lines' radiance through the model's PSF, as its counts see it (in the radiance's own dtype)."""
     from sim.sensor import apply_psf
 
     inst, fx = model_ctx.instrument, model_ctx.effects
@@ -223,17 +224,18 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> Lo
     samp = sampling_variance(record, model_ctx, twin_radiance, np.asarray(rec.bbl, bool), log)
     v, v_shape = samp.pixel_variance, samp.band_shape
     sampling = {"median_sampling_variance": samp.median_over_noise, "p90_sampling_variance": samp.p90_over_noise}
-    valid = unsaturated(measured, synthetic, inst.bit_depth)
+    unsat = unsaturated(measured, synthetic, inst.bit_depth)
+    valid = unsat & scene_pixels(ctx.material, rec.shutter_closed)
     log(f"loop: attributing the residual ({len(candidates)} candidate effects; the model's sampling adds a median "
-        f"{samp.median_over_noise:.2f} x the noise variance per pixel; {int((~valid).sum())} pixels at or beside "
-        f"the ADC's limit left out)")
+        f"{samp.median_over_noise:.2f} x the noise variance per pixel; {int((~unsat).sum())} pixels at or beside "
+        f"the ADC's limit and {int((unsat & ~valid).sum())} more of sky left out)")
     limits = thresholds()
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed, valid=valid,
                        synthetic_noise=noise, bands=np.asarray(rec.bbl, bool),
                        settings=search_settings(model_ctx, limits.relevance),
                        pixel_variance=v, pixel_covariance=v_shape,
                        negligible=lambda name, p: is_negligible(limits.negligible, name, p, inst.line_rate_hz),
-                       bias_pixels=len(dark_regions(rec.shutter_closed)[0]) * inst.pixels_per_line)
+                       bias_pixels=len(dark_regions(rec.shutter_closed)[0]) * inst.pixels_per_line, log=log)
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)
@@ -262,8 +264,10 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> Lo
                       error_before=err_before, error_after=err_after,
                       error_floor=error_floor(model_ctx.covariance(), inst.gain, samp, np.asarray(rec.bbl, bool)),
                       chi2_dof_before=result.chi2_dof_before, chi2_dof_after=result.chi2_dof_after,
-                      saturated_px=int((~valid).sum()), metrics_before=metrics_before, metrics_after=metrics_after,
-                      diagnostics={**diagnostics, "sampling": sampling}, wall_s=time.perf_counter() - t0)
+                      saturated_px=int((~unsat).sum()), metrics_before=metrics_before, metrics_after=metrics_after,
+                      diagnostics={**diagnostics, "sampling": sampling,
+                                   "sky": sky_residual(meas_rad, before_rad, ctx.material, unsat, open_, bbl)},
+                      wall_s=time.perf_counter() - t0)
     envi.write_text_atomic(out / "model.toml", model_toml(loop.effects, record))
     envi.write_text_atomic(out / "loop.json", json.dumps(loop.to_json(), indent=1, default=float, allow_nan=False)
                            + "\n")

@@ -22,10 +22,11 @@ Method:
    gain of at least ``min_chi2_gain``); refit all chosen effects jointly;
    repeat until chi2/dof is within noise of 1 or nothing earns its place;
    then drop any chosen effect whose drop-one delta BIC no longer passes.
-   A large scan (over ``SCREEN_PX`` usable pixels) is searched forward on
-   blocks of whole lines with every dark line; the effects chosen there are
-   refitted jointly, and each tested again by drop-one delta BIC, on every
-   pixel, so what is reported is the whole scan's.
+   A large scan (over ``FIT_PX`` usable pixels) is searched, refitted and
+   given its intervals on ``fit_lines``: blocks of whole lines spread over the
+   scan that hold about ``FIT_PX`` usable pixels, and some of each dark
+   region's lines (``diagnostics["fit_lines"]`` says how many). The localised
+   misfits, the twin after and the residual's report see every pixel.
    The model's own error (its finite sampling at mixed pixels), when given
    per pixel with its band covariance, is added to the noise in the whitening.
    The honest sample size: with ``phi`` the chi2/dof left after the fit and
@@ -57,14 +58,14 @@ selection threshold is raised by three standard deviations of that term.
 
 
 The package by job: ``settings`` (the library, gates and result), ``fit`` (the problem and its fits),
-``select`` (screening and the forward/backward search), ``blobs`` (missing objects), ``diagnostics`` (what is
-left, and the unexplained test) and ``search`` (``attribute`` itself).
+``select`` (the lines a large scan is fitted on, and the forward/backward search), ``blobs`` (missing objects),
+``diagnostics`` (what is left, and the unexplained test) and ``search`` (``attribute`` itself).
 """
 
 from validation.attribution.fit import BLOCK_PX, _block_cov, coregister, delta_bic
 from validation.attribution.search import NUISANCE, attribute
-from validation.attribution.select import SCREEN_PX
+from validation.attribution.select import FIT_PX, fit_lines
 from validation.attribution.settings import ALL, AttributionResult, Relevance, SearchSettings
 
-__all__ = ["ALL", "BLOCK_PX", "NUISANCE", "SCREEN_PX", "AttributionResult", "Relevance", "SearchSettings",
-           "_block_cov", "attribute", "coregister", "delta_bic"]
+__all__ = ["ALL", "BLOCK_PX", "NUISANCE", "FIT_PX", "AttributionResult", "Relevance", "SearchSettings",
+           "_block_cov", "attribute", "coregister", "delta_bic", "fit_lines"]

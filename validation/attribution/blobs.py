@@ -44,20 +44,27 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
     # Without the synthetic's noise, covering a pixel drops part of that noise: its expected whitened share.
     dropped = 0.0 if prob.exact else float(np.trace(prob.wt.T @ prob.cov_synth @ prob.wt))
     resid = m - model
+    closed = ctx.shutter_closed
+    boxes = ndimage.find_objects(labels)
     out = []
     for lab in keep:
-        comp = np.zeros(valid.shape, bool)
-        comp[sl] = (labels == lab) & valid[sl]
-        if not comp.any() or comp.sum() > 0.1 * n_pix:
+        # The component's box, 2 pixels wider (its region's dilation), in the scan's lines: each blob's work
+        # is the size of the blob, not of the scan.
+        box = boxes[lab - 1]
+        win = (slice(max(box[0].start + sl.start - 2, sl.start), min(box[0].stop + sl.start + 2, sl.stop)),
+               slice(max(box[1].start - 2, 0), min(box[1].stop + 2, valid.shape[1])))
+        comp_w = (labels[win[0].start - sl.start:win[0].stop - sl.start, win[1]] == lab) & valid[win]
+        if not comp_w.any() or comp_w.sum() > 0.1 * n_pix:
             continue
-        region = ndimage.binary_dilation(comp, iterations=2) & valid & ~ctx.shutter_closed[:, None]
-        r = resid[region]
-        noise_r = model[region] - signal[region]
-        wr = prob.white(r, region)
+        region_w = ndimage.binary_dilation(comp_w, iterations=2) & valid[win] & ~closed[win[0], None]
+        where = (win, region_w)
+        r = resid[win][region_w]
+        noise_r = model[win][region_w] - signal[win][region_w]
+        wr = prob.white(r, where)
         best = None
         for kind in ("occluding", "added", "shaded"):
-            fit = _blob_cover(kind, prob, comp[region], region, wr, r, m[region] - noise_r, signal[region],
-                              prob.bias[region], per_pixel, dropped)
+            fit = _blob_cover(kind, prob, comp_w[region_w], where, wr, r, m[win][region_w] - noise_r,
+                              signal[win][region_w], prob.bias[win][region_w], per_pixel, dropped)
             if fit is not None and (best is None or fit[0] > best[0]):
                 best = fit
         if best is None:
@@ -69,12 +76,14 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
             continue
         sigma = math.sqrt(max(delta_ssr, 0.0) / phi / (float(cover.sum()) * bands))
         # Practical relevance: an object differs from the scene it stands in by a visible fraction of it.
-        above = np.abs(signal[region] - prob.bias[region])[cover > 0]
+        above = np.abs(signal[win][region_w] - prob.bias[win][region_w])[cover > 0]
         # Against the scene's typical signal where the local one is faint (shadows, far forest): there a
         # few counts of sampling difference would otherwise look like a contrasting object.
         contrast = float(np.abs(d[cover > 0]).mean() / max(above.mean(), typical, 1e-9))
         if contrast < min_contrast or sigma < min_sigma:
             continue
+        region = np.zeros(valid.shape, bool)
+        region[win] = region_w
         member = np.zeros(valid.shape, bool)
         member[region] = cover > 0
         ls, ss = np.nonzero(member)

@@ -163,7 +163,7 @@ class _Problem:
             shape = self.cov_resid if pixel_covariance is None else np.asarray(pixel_covariance, float)
             self.level, self.wts = _whitening_levels(self.cov_resid, shape, np.asarray(pixel_variance, float))
         lines, samples, bands = measured.shape
-        self.bias = np.broadcast_to(ctx.bias_cube(lines), (lines, samples, bands)).astype(float)
+        self.bias = np.broadcast_to(np.asarray(ctx.bias_cube(lines), float), (lines, samples, bands))  # a view
         if not self.exact:
             z = correlated_noise((lines, samples, bands), self.cov_synth, np.random.default_rng(seed))
             self.probe = self.bias + z
@@ -175,10 +175,16 @@ class _Problem:
 
     def white(self, cube, where=None) -> np.ndarray:
         """Whitened residuals: the dark-line band covariance, and per pixel the model's sampling variance.
-        ``where``: the (lines, samples) mask that selected ``cube``'s rows, for a masked ``(n, bands)`` array."""
+        ``where``: the (lines, samples) mask that selected ``cube``'s rows, for a masked ``(n, bands)`` array, or
+        ``(window, mask)``: a window of the scan (a pair of slices) and the mask within it."""
         if self.wts is None:
             return cube @ self.wt
-        level = self.level if where is None else self.level[where]
+        if where is None:
+            level = self.level
+        elif isinstance(where, tuple):
+            level = self.level[where[0]][where[1]]
+        else:
+            level = self.level[where]
         w = np.empty(cube.shape)
         for k, wt in enumerate(self.wts):
             rows = level == k
@@ -273,12 +279,19 @@ def _gauss_newton(fun, x0, lo, hi, *, affine: bool, max_iter: int = 8, r0=None):
     return x, r, J
 
 
-def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: int = 8) -> _Fit:
-    """Bounded least squares of ``cand``'s parameters on top of ``chain`` (held fixed), on ``mask`` pixels."""
-    pos = ORDER.index(cand.name)
-    before = [e for e in chain if ORDER.index(e[0]) <= pos]
-    after = [e for e in chain if ORDER.index(e[0]) > pos]
-    pre = apply_all(before, prob.base, prob.ctx)
+def split_chain(chain: list, name: str) -> tuple[list, list]:
+    """The effects of ``chain`` applied before effect ``name`` (or at its place), and those applied after it."""
+    pos = ORDER.index(name)
+    return [e for e in chain if ORDER.index(e[0]) <= pos], [e for e in chain if ORDER.index(e[0]) > pos]
+
+
+def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: int = 8, starts=None,
+         pre: np.ndarray | None = None) -> _Fit:
+    """Bounded least squares of ``cand``'s parameters on top of ``chain`` (held fixed), on ``mask`` pixels.
+    ``starts``: where to start instead of the candidate's own starts (the fit's optimum in an earlier round);
+    ``pre``: the chain's effects before the candidate applied to ``prob.base``, when already made."""
+    before, after = split_chain(chain, cand.name)
+    pre = apply_all(before, prob.base, prob.ctx) if pre is None else pre
     ctx = prob.ctx
     offset = 10.0 * float(prob.wz2[mask].sum()) if not prob.exact else 0.0
     reshapes = not prob.exact and EFFECTS[cand.name].reshapes_noise
@@ -301,7 +314,7 @@ def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: i
 
     # Starts strictly inside the bounds: a start on a bound can stall the iteration there.
     inset = 0.01 * (cand.hi - cand.lo)
-    starts = [np.clip(x0, cand.lo + inset, cand.hi - inset) for x0 in cand.starts]
+    starts = [np.clip(x0, cand.lo + inset, cand.hi - inset) for x0 in (cand.starts if starts is None else starts)]
     tried = [(x0, fun(x0)) for x0 in starts]
     x0, r0 = min(tried, key=lambda t: float(t[1] @ t[1]))
     x, r, J = _gauss_newton(fun, x0, cand.lo, cand.hi, affine=EFFECTS[cand.name].linear and not reshapes,

@@ -18,7 +18,7 @@ from validation.jsonable import jsonable
 from validation.attribution.blobs import _blob_fill, _blobs
 from validation.attribution.diagnostics import _diagnostics, _noise_test, _rms, _unexplained
 from validation.attribution.fit import _Cand, _Fit, _Problem, _candidates, _fit, _joint, coregister
-from validation.attribution.select import _Selector, _screening
+from validation.attribution.select import _Selector, fit_lines
 from validation.attribution.settings import ALL, AttributionResult, SearchSettings, _Z95
 
 
@@ -85,7 +85,7 @@ def _effect_entry(fit: _Fit, ctx: Context, alt: _Fit | None = None) -> Finding:
 def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL,
               settings: SearchSettings = SearchSettings(), rerender=None, rerender_step: dict | None = None,
               seed: int = 0, synthetic_noise=None, valid=None, bands=None, pixel_variance=None,
-              pixel_covariance=None, negligible=None, bias_pixels: int | None = None) -> AttributionResult:
+              pixel_covariance=None, negligible=None, bias_pixels: int | None = None, log=None) -> AttributionResult:
     """Find the effects of the library that the model lacks, or report the residual as unexplained.
 
     ``measured_counts``, ``synthetic_counts``: ``(lines, samples, bands)``
@@ -107,7 +107,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     that bias's error is common to every pixel, so the test for a mean residual spectrum allows for it.
     ``bands``: the bands to fit on (indices or a boolean mask, e.g. the good-band
     list; default all); the effects found are applied to every band of
-    ``model_counts_after``.
+    ``model_counts_after``. ``log(message)``: the search's progress, a line a round.
     """
     inp = _inputs(measured_counts, synthetic_counts, ctx, candidates, settings.edge_lines, synthetic_noise,
                   valid, bands, pixel_variance, pixel_covariance)
@@ -118,9 +118,10 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     cands = _candidates(candidates, inp.ctx, inp.valid, inp.coreg["line_shift_px"])
     diagnostics = {"coregistration": inp.coreg, "fit_bands": inp.fit_bands.tolist(),
                    "edge_lines": int(settings.edge_lines)}
-    found = _search(inp, prob, cands, settings, negligible, seed, "missing_object" in candidates, diagnostics)
+    found = _search(inp, prob, cands, settings, negligible, seed, "missing_object" in candidates, diagnostics,
+                    log or (lambda m: None))
     after = _after(inp, prob, found)
-    beside = _with_nuisance(prob, found.fits, cands, found.used)
+    beside = _with_nuisance(found.fit_prob, found.fits, cands, found.fit_mask)
     alts = beside[:len(found.fits)] if beside else [None] * len(found.fits)
     effects = [_effect_entry(f, inp.ctx_full, a) for f, a in zip(found.fits, alts)]
     effects += [_object_entry(b, fill, after.model_full) for b, fill in zip(found.blobs, after.fills)]
@@ -209,53 +210,61 @@ def _inputs(measured_counts, synthetic_counts, ctx: Context, candidates, edge_li
 @dataclass(frozen=True)
 class _Found:
     """What the search chose: the global effects' joint fits, the localised misfits (blobs), the pixels left
-    for the global fits once the blobs are masked, and every candidate's row of every round."""
+    for the global fits once the blobs are masked, and every candidate's row of every round. ``fit_prob`` and
+    ``fit_mask``: the problem and pixels the global effects were fitted on (the whole scan's, or a large scan's
+    ``fit_lines``)."""
 
     fits: list
     blobs: list
     used: np.ndarray
     table: list
+    fit_prob: _Problem
+    fit_mask: np.ndarray
 
 
 def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negligible, seed: int,
-            objects: bool, diagnostics: dict) -> _Found:
-    """Forward selection and backward elimination of the global effects (forward on blocks of lines for a
-    large scan, ``_screening``), then up to two rounds of localised misfits, each masked and the selection
-    redone from the effects already chosen."""
+            objects: bool, diagnostics: dict, log) -> _Found:
+    """Forward selection and backward elimination of the global effects (on ``fit_lines`` for a large scan),
+    then up to two rounds of localised misfits on every pixel, each masked and the selection redone from the
+    effects already chosen."""
     rel, bands = settings.relevance, inp.m.shape[2]
-    selector = _Selector(prob, cands, settings, negligible)
     used = inp.valid.copy()
-    screen = _screening(inp.ctx.shutter_closed, inp.valid)
-    if screen is not None:
-        keep, fitted = screen
-        sub_noise = None if inp.noise is None else inp.noise[keep]
-        sub_pv = None if inp.pixel_variance is None else inp.pixel_variance[keep]
-        screener = _Selector(_Problem(inp.m[keep], inp.s[keep], inp.ctx.take_lines(keep), sub_noise, seed, sub_pv,
-                                      inp.pixel_covariance), cands, settings, negligible)
-        diagnostics["screening"] = {"lines": int(len(keep)), "of_lines": int(len(inp.ctx.shutter_closed)),
-                                    "fitted_lines": int(fitted.sum())}
+    lines = fit_lines(inp.ctx.shutter_closed, inp.valid)
+    if lines is None:
+        keep, fitted, fit_prob = slice(None), np.ones(len(inp.valid), bool), prob
+    else:
+        keep, fitted = lines
+        fit_prob = _Problem(inp.m[keep], inp.s[keep], inp.ctx.take_lines(keep),
+                            None if inp.noise is None else inp.noise[keep], seed,
+                            None if inp.pixel_variance is None else inp.pixel_variance[keep], inp.pixel_covariance)
+        diagnostics["fit_lines"] = {"lines": int(len(keep)), "of_lines": int(len(inp.ctx.shutter_closed)),
+                                    "fitted_lines": int(fitted.sum()),
+                                    "fitted_px": int((inp.valid[keep] & fitted[:, None]).sum()),
+                                    "of_px": int(inp.valid.sum())}
+        log(f"attribution: the global effects fitted on {len(keep)} of {len(inp.valid)} lines "
+            f"({diagnostics['fit_lines']['fitted_px']} of {diagnostics['fit_lines']['of_px']} usable pixels)")
+    selector = _Selector(fit_prob, cands, settings, negligible, log)
 
-    def select(start=()):
-        if screen is None:
-            return selector.run(used, start=start)
-        chosen, rows = screener.run(used[keep] & fitted[:, None], start=start)
-        return selector.refit(chosen, used), [{**row, "screened": True} for row in rows]
+    def fit_mask():
+        return used[keep] & fitted[:, None]
 
-    fits, table = select()
+    fits, table = selector.run(fit_mask())
     blobs: list = []
     for _ in range(2 if objects else 0):
         model = prob.model([f.pair for f in fits])
         phi = max(1.0, float((prob.white(inp.m - model)[used] ** 2).sum()) / max(used.sum() * bands, 1))
         new = _blobs(prob, model, inp.ctx, used, phi, settings.bic_threshold, min_contrast=rel.min_contrast,
                      min_area_px=rel.min_area_px, min_sigma=rel.min_sigma)
+        del model
+        log(f"attribution: {len(new)} localised misfit(s) found on every pixel")
         if not new:
             break
         blobs += new
         for b in new:
             used &= ~ndimage.binary_dilation(b["mask"], iterations=2)
-        fits, rows = select(start=fits)
+        fits, rows = selector.run(fit_mask(), start=fits)
         table += rows
-    return _Found(fits, blobs, used, table)
+    return _Found(fits, blobs, used, table, fit_prob, fit_mask())
 
 
 @dataclass(frozen=True)
@@ -288,8 +297,8 @@ def _after(inp: _Inputs, prob: _Problem, found: _Found) -> _After:
     for b in found.blobs:
         fill = _blob_fill(b, inp.m_full, model_full, signal_full, inp.ctx_full)
         patch_full += fill["patch"]
-        fills.append(fill)
         objects.append(object_patch(fill["patch"], b["region"], above_full))
+        fills.append({k: v for k, v in fill.items() if k != "patch"})  # a full cube each: in patch_full now
     model_after_full = model_full + patch_full
     valid, bands = inp.valid, inp.m.shape[2]
     n_all = int(valid.sum()) * bands

@@ -1,37 +1,49 @@
-"""Choosing effects: screening on blocks of lines, delta BIC, cross-validated gain and the forward and backward
+"""Choosing effects: the lines a large scan is fitted on, delta BIC, cross-validated gain and the forward and backward
 search."""
 
 from __future__ import annotations
 
 
 import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
-from sim.effects import material_weight
-from validation.attribution.fit import _Fit, _Problem, _corr_area, _fit, _joint, delta_bic
+from sim.effects import apply_all, material_weight
+from validation.attribution.fit import _Fit, _Problem, _corr_area, _fit, _joint, delta_bic, split_chain
 from validation.attribution.settings import SearchSettings
 
 
-#: Above this many usable open pixels the candidates are screened on blocks of whole lines spread over the
-#: scan (at least this many pixels, every dark line), and the effects chosen there are refitted and tested
-#: again (backward elimination) on every pixel: the forward rounds fit each candidate several times, and at the
-#: full panorama's size (1.3 M pixels) a tenth of them holds all the power they need.
-SCREEN_PX = 150_000
+#: Above this many usable open pixels the global effects are searched, refitted and given their intervals on a
+#: subset of whole lines (``fit_lines``): blocks spread over the scan that hold about this many usable open
+#: pixels, and some of each dark region's lines. The localised misfits and the residual's report still see every
+#: pixel. Each fit evaluates the whole chain of effects on its cube some tens of times a candidate and round, so
+#: at the full panorama's size (1.3 M pixels) a search over every pixel takes most of an hour, while a tenth of
+#: them holds the power the fits need (the thesis's effects stand out at delta BIC 1e3 to 1e5 on the quick
+#: size's 40 000 pixels).
+FIT_PX = 60_000
 
 
-SCREEN_BLOCK_LINES = 96
+FIT_BLOCK_LINES = 48
 
 
-#: Lines kept on each side of a screened block but left out of its fit: as far as an operator reaches along
-#: the lines (a pose lag of up to 20 lines at 20 Hz; the widest blur's kernel, 17), so the seams between
+#: Lines kept on each side of a block but left out of its fit: as far as an operator reaches along the lines (a
+#: pose lag at its bound, 1 s, is 20 lines at 20 Hz; the widest blur's kernel reaches 17), so the seams between
 #: blocks never enter a residual.
-SCREEN_MARGIN_LINES = 24
+FIT_MARGIN_LINES = 20
 
 
-def _screening(closed: np.ndarray, valid: np.ndarray):
-    """``(line indices to keep, (kept lines,) bool: fitted there)`` for screening, or None to use every line."""
-    target_px, block, margin = SCREEN_PX, SCREEN_BLOCK_LINES, SCREEN_MARGIN_LINES
+#: Dark lines kept of each dark region, evenly spaced over it: enough for the band covariance (60 x 60 from
+#: 16 000 pixels at 800 samples a line), and the drift's line variable still spans the region.
+FIT_DARK_LINES = 20
+
+
+def fit_lines(closed: np.ndarray, valid: np.ndarray):
+    """``(line indices to keep, (kept lines,) bool: fitted there)`` for a large scan, or None to use every line."""
+    target_px, block, margin = FIT_PX, FIT_BLOCK_LINES, FIT_MARGIN_LINES
     open_idx = np.flatnonzero(~closed)
     usable = int(valid[open_idx].sum()) if len(open_idx) else 0
     if usable <= target_px:
@@ -40,13 +52,25 @@ def _screening(closed: np.ndarray, valid: np.ndarray):
     if k * (block + 2 * margin) > 0.5 * len(open_idx):
         return None  # hardly less than the whole scan
     a, b = int(open_idx[0]), int(open_idx[-1]) + 1
-    keep, fitted = closed.copy(), closed.copy()
+    keep = np.zeros(len(closed), bool)
+    for region in (np.flatnonzero(closed[:a]), b + np.flatnonzero(closed[b:])):
+        take = np.unique(np.round(np.linspace(0, len(region) - 1, min(FIT_DARK_LINES, len(region)))).astype(int))
+        keep[region[take]] = True
+    fitted = keep.copy()
     for s0 in np.round(a + (np.arange(k) + 0.5) * (b - a) / k - block / 2).astype(int):  # centred in k equal parts
         keep[max(a, s0 - margin):min(b, s0 + block + margin)] = True
         fitted[s0:s0 + block] = True
     idx = np.flatnonzero(keep)
     return idx, fitted[idx]
 
+
+def parallel_map(fn, items: list, workers: int) -> list:
+    """``[fn(i) for i in items]`` on ``workers`` threads, in order. Each candidate's fit is independent of the
+    others', and its work (numpy, scipy.ndimage, one-thread BLAS) releases the GIL."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(i) for i in items]
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(fn, items))
 
 
 def _folds(shape, mask, block: int) -> list[np.ndarray]:
@@ -57,11 +81,28 @@ def _folds(shape, mask, block: int) -> list[np.ndarray]:
 
 
 class _Selector:
-    def __init__(self, prob: _Problem, cands, settings: SearchSettings, negligible=None):
+    def __init__(self, prob: _Problem, cands, settings: SearchSettings, negligible=None, log=None):
+        self.log = log or (lambda m: None)
         self.prob, self.cands, self.stop_at_noise = prob, cands, settings.stop_at_noise
         self.negligible, self.relevance = negligible, settings.relevance
         self.bic_threshold, self.min_chi2_gain = settings.bic_threshold, settings.min_chi2_gain
         self.max_effects = settings.max_effects
+        self.workers = settings.workers or os.cpu_count() or 1
+        #: Each candidate's optimum in the latest round it was fitted: where its next fit starts.
+        self.warm: dict[str, np.ndarray] = {}
+
+    def _warm_start(self, cand) -> list | None:
+        """One start, at the candidate's last optimum, for a candidate of several starts fitted before: the
+        effects added since move its optimum a little, not to another basin. None: its own starts."""
+        x = self.warm.get(cand.label)
+        return None if x is None or len(cand.starts) < 2 else [x]
+
+    def _pres(self, todo) -> dict[str, np.ndarray]:
+        """The chain's effects before each candidate applied to the model's cube, once for each distinct part."""
+        parts = {repr(tuple(b)): b for b in (split_chain(self.chain, c.name)[0] for c in todo)}
+        made = parallel_map(lambda b: apply_all(b, self.prob.base, self.prob.ctx), list(parts.values()),
+                            self.workers)
+        return dict(zip(parts, made))
 
     def _relevant(self, fit: _Fit, ssr0: float, mask) -> bool:
         """Practical relevance: a global effect removes ``min_chi2_gain`` of chi2/dof and explains
@@ -109,7 +150,7 @@ class _Selector:
         for train, test in (folds, folds[::-1]):
             if not train.any() or not test.any():
                 return float("nan")
-            f = _fit(prob, self.chain, fit.cand, train, max_iter=4)
+            f = _fit(prob, self.chain, fit.cand, train, max_iter=4, starts=[fit.x])
             gain += prob.ssr(self.chain, test)[0] - prob.ssr(self.chain + [f.pair], test)[0]
         return gain
 
@@ -127,15 +168,22 @@ class _Selector:
             chi2 = ssr0 / max(n - k_before, 1)
             if self.stop_at_noise and chi2 <= 1.0 + 3.0 * math.sqrt(2.0 / n):
                 break
+            t0 = time.perf_counter()
             chosen = {f.cand.label for f in self.fits}
-            scored = []
-            for cand in self.cands:
-                if cand.label in chosen or (cand.name != "material_scale" and cand.name in
-                                            {f.cand.name for f in self.fits}):
-                    continue
-                fit = _fit(prob, self.chain, cand, mask)
+            todo = [c for c in self.cands if c.label not in chosen and (
+                c.name == "material_scale" or c.name not in {f.cand.name for f in self.fits})]
+
+            pres = self._pres(todo)
+
+            def fit_one(cand):
+                before = tuple(split_chain(self.chain, cand.name)[0])
+                fit = _fit(prob, self.chain, cand, mask, starts=self._warm_start(cand), pre=pres[repr(before)])
                 self._score(fit, ssr0, mask, k_before)
-                scored.append(fit)
+                return fit
+
+            scored = parallel_map(fit_one, todo, self.workers)
+            pres.clear()  # the cubes go before the winner's refits
+            self.warm.update({f.cand.label: f.x for f in scored})
             scored.sort(key=lambda f: -f.delta_bic)
             winner = None
             for fit in scored:
@@ -155,6 +203,8 @@ class _Selector:
                               "delta_ssr": fit.delta_ssr, "delta_bic": fit.delta_bic, "cv_gain": fit.cv_gain,
                               "phi": fit.phi, "corr_area_px": fit.area, "chosen": fit is winner,
                               "negligible": fit.negligible})
+            self.log(f"attribution: round {rnd}: {winner.cand.label if winner else 'nothing'} chosen of "
+                     f"{len(scored)} candidates (chi2/dof {chi2:.3f} before it; {time.perf_counter() - t0:.0f} s)")
             if winner is None:
                 break
             self.fits.append(winner)
@@ -162,14 +212,6 @@ class _Selector:
             self.chain = [f.pair for f in self.fits]
         self._backward(mask)
         return self.fits, table
-
-    def refit(self, fits: list[_Fit], mask) -> list[_Fit]:
-        """The effects ``fits`` (chosen on another problem over the same scan) refitted jointly on ``mask`` of
-        this one, then backward elimination here."""
-        self.fits = _joint(self.prob, list(fits), mask) if fits else []
-        self.chain = [f.pair for f in self.fits]
-        self._backward(mask)
-        return self.fits
 
     def _backward(self, mask) -> None:
         """Drop-one delta BIC of each chosen effect (the others at their joint values); drop those that fail."""
