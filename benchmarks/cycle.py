@@ -29,12 +29,14 @@ from pathlib import Path
 
 # This folder holds drivers.py and validation.py, which would shadow the packages: drop it from the path.
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-sys.path.append(str(Path(__file__).resolve().parent))  # last: for peak_memory, after every package
+
+
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import os  # noqa: E402
 import tempfile  # noqa: E402
+import runpy  # noqa: E402
 import time  # noqa: E402
 
 from controller.collection import collect, truth
@@ -43,7 +45,8 @@ from controller import demo
 
 from controller.processing import queue  # noqa: E402
 from controller.config import config_path  # noqa: E402
-from peak_memory import PeakMemory  # noqa: E402
+# By its file: on sys.path this folder's drivers.py and validation.py would shadow the packages.
+PeakMemory = runpy.run_path(str(Path(__file__).with_name("peak_memory.py")))["PeakMemory"]
 
 STAGES = ("collect", *queue.STEPS)
 
@@ -78,7 +81,7 @@ def timed_collection(args, run_dir: Path) -> tuple[Path, float, float]:
 
     ns = argparse.Namespace(run_dir=run_dir, seed=args.seed, truth=args.truth, full=not args.quick,
                             config=config_path("collection", "hourly.toml"))
-    subsamples = None if args.quick else args.truth_subsamples
+    subsamples = args.truth_subsamples
     collect.weather_clock, truth.truth_source_factory = stamped, truth_factory_with(subsamples)
     try:
         t0 = time.perf_counter()
@@ -110,12 +113,14 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="the collection config's [quick] size (a smoke test)")
     ap.add_argument("--truth", type=Path, default=None, help="truth profile (default: the thesis's)")
     ap.add_argument("--seed", type=int, default=5)
-    ap.add_argument("--truth-subsamples", type=int, default=2,
-                    help="at the full size, the truth world's rays per pixel edge (its own default: 4)")
+    ap.add_argument("--truth-subsamples", type=int, default=None,
+                    help="the truth world's rays per pixel edge (default: 2 at the full size, its own 8 at --quick)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="render workers (default: CPU count)")
     ap.add_argument("--keep", type=Path, default=None, help="runs folder to keep the record in (default: a temp)")
     args = ap.parse_args()
     args.truth = args.truth or config_path("truth", "thesis.toml")
+    if args.truth_subsamples is None and not args.quick:
+        args.truth_subsamples = 2
     log = demo.Progress(len(STAGES)).say
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = args.keep or Path(tmp)
@@ -131,7 +136,7 @@ def main() -> int:
             return 1
     print(f"size={'quick' if args.quick else 'full'}")
     print(f"workers={args.workers}")
-    print(f"truth_subsamples={'default' if args.quick else args.truth_subsamples}")
+    print(f"truth_subsamples={args.truth_subsamples or 'default'}")
     print(f"truth_prerender_s={prerender:.1f}")
     for name in STAGES:
         print(f"{name}_s={times[name]:.1f}")

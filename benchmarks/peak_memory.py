@@ -1,7 +1,7 @@
 """The peak of the summed resident memory of a process and all its descendants, for the benchmarks.
 
-A script of this folder reaches it by appending the folder to the end of ``sys.path`` (after the installed
-packages, so that ``benchmarks/drivers.py`` and ``benchmarks/validation.py`` never shadow them).
+A script of this folder loads it by its file (``runpy.run_path``): on ``sys.path`` this folder would shadow
+the packages drivers and validation with its own drivers.py and validation.py.
 """
 
 from __future__ import annotations

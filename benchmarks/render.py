@@ -36,9 +36,10 @@ import os
 import sys
 
 # Run as a script, this folder comes first on sys.path, where another benchmark's name can shadow a package
+
+
 # (a benchmarks/coverage.py hid the coverage package that numba imports): this script imports nothing from it.
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-sys.path.append(os.path.dirname(os.path.abspath(__file__)))  # last: for peak_memory, after every package
 
 # One BLAS thread in this process, as distributed gives its workers: on 2 shared cores OpenBLAS's threads spin
 # against the other work, and the counts stage (correlated noise) ran 13x slower with them (7 s -> 95 s).
@@ -48,6 +49,7 @@ import json  # noqa: E402
 import subprocess  # noqa: E402
 from dataclasses import replace  # noqa: E402
 import tempfile  # noqa: E402
+import runpy  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -63,7 +65,8 @@ from sim.render import RenderContext, SceneWorld, _scan, _trace_line, counts_lin
 from sim.scene.config import SceneConfig  # noqa: E402
 from sim.site import Site  # noqa: E402
 from sim.sky_cache import SkyBake  # noqa: E402
-from peak_memory import PeakMemory  # noqa: E402
+# By its file: on sys.path this folder's drivers.py and validation.py would shadow the packages.
+PeakMemory = runpy.run_path(str(Path(__file__).with_name("peak_memory.py")))["PeakMemory"]
 
 START_UTC = np.datetime64("2003-08-28T14:00:00", "ns")  # 10:00 EDT, the thesis's collection
 WORKERS = 2

@@ -42,9 +42,11 @@ def unsaturated(measured: np.ndarray, synthetic: np.ndarray, bit_depth: int) -> 
 
 def scene_pixels(material: np.ndarray, shutter_closed: np.ndarray) -> np.ndarray:
     """``(lines, samples)`` pixels of the dark lines (what the bias, noise and stray light are told from) and of
-    the open ones whose twin sees a surface of the scene (its truth image's material >= 0), not the sky. The sky's radiance is the atmosphere model's (its angular shape and the turbidity fitted to the
-    measured radiation), which no effect of the library describes: the full panorama looks above the horizon
-    over a tenth of its pixels, and a fraction of a percent of sky light there would be fitted as a gain."""
+    the open ones whose twin sees a surface of the scene (its truth image's material >= 0), not the sky.
+
+    The sky's radiance is the atmosphere model's (its angular shape and the turbidity fitted to the measured
+    radiation), which no effect of the library describes: the full panorama looks above the horizon over a
+    tenth of its pixels, and a fraction of a percent of sky light there would be fitted as a gain."""
     return (np.asarray(material) >= 0) | np.asarray(shutter_closed, bool)[:, None]
 
 

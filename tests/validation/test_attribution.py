@@ -315,28 +315,31 @@ def test_the_models_own_error_at_mixed_pixels_is_whitened_with_its_band_shape():
                   pixel_covariance=np.eye(3))
 
 
-def test_screening_on_blocks_of_lines_chooses_what_the_full_search_chooses(monkeypatch):
-    """Above ``SCREEN_PX`` usable pixels the forward search runs on blocks of whole lines (every dark line
-    kept, margins as far as the operators reach left out of the fit); the effects it chooses are refitted on
-    every pixel. It must end where the search over every pixel ends."""
+def test_a_large_scan_is_fitted_on_blocks_of_lines_and_finds_what_every_pixel_finds(monkeypatch):
+    """Above ``FIT_PX`` usable pixels the global effects are searched, refitted and given their intervals on
+    blocks of whole lines (some of each dark region's lines kept, margins as far as the operators reach left
+    out of the fit); the twin after and the residual's report see every pixel. It must choose what the search
+    over every pixel chooses, each parameter of that search inside its interval."""
     from validation.attribution import select
 
     measured, synthetic, noise = collection(21, [("stray_light", {"counts": 7.0}), ("psf", {"sigma_px": 0.8})])
     ctx, _, _ = scene()
     full = attribute(measured, synthetic, ctx, synthetic_noise=noise)
-    monkeypatch.setattr(select, "SCREEN_PX", 1000)
-    monkeypatch.setattr(select, "SCREEN_BLOCK_LINES", 24)
-    monkeypatch.setattr(select, "SCREEN_MARGIN_LINES", 8)
-    screened = attribute(measured, synthetic, ctx, synthetic_noise=noise)
-    assert screened.diagnostics["screening"] == {"lines": 2 * DARK + 40, "of_lines": LINES,
-                                                 "fitted_lines": 2 * DARK + 24}
-    assert "screening" not in full.diagnostics
-    got = {e.name: e.effect_params() for e in screened.effects}
+    monkeypatch.setattr(select, "FIT_PX", 1000)
+    monkeypatch.setattr(select, "FIT_BLOCK_LINES", 24)
+    monkeypatch.setattr(select, "FIT_MARGIN_LINES", 8)
+    monkeypatch.setattr(select, "FIT_DARK_LINES", 4)
+    part = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    diag = part.diagnostics["fit_lines"]
+    assert (diag["lines"], diag["of_lines"], diag["fitted_lines"]) == (2 * 4 + 40, LINES, 2 * 4 + 24)
+    assert "fit_lines" not in full.diagnostics
+    got = {e.name: e for e in part.effects}
     assert set(got) == {e.name for e in full.effects} == {"stray_light", "psf"}
     for e in full.effects:
         for k, v in e.effect_params().items():
-            assert got[e.name][k] == pytest.approx(v, rel=1e-3, abs=1e-3), (e.name, k)
-    assert screened.chi2_dof_after == pytest.approx(full.chi2_dof_after, rel=1e-3)
+            lo, hi = got[e.name].interval[k]
+            assert lo <= v <= hi, (e.name, k, v, (lo, hi))
+    assert part.chi2_dof_after == pytest.approx(full.chi2_dof_after, rel=1e-2)
 
 
 def test_the_models_bias_error_is_not_taken_for_an_unexplained_mean_spectrum():

@@ -286,10 +286,12 @@ def split_chain(chain: list, name: str) -> tuple[list, list]:
 
 
 def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: int = 8, starts=None,
-         pre: np.ndarray | None = None) -> _Fit:
+         pre: np.ndarray | None = None, r_neutral: np.ndarray | None = None) -> _Fit:
     """Bounded least squares of ``cand``'s parameters on top of ``chain`` (held fixed), on ``mask`` pixels.
     ``starts``: where to start instead of the candidate's own starts (the fit's optimum in an earlier round);
-    ``pre``: the chain's effects before the candidate applied to ``prob.base``, when already made."""
+    ``pre``: the chain's effects before the candidate applied to ``prob.base``, when already made;
+    ``r_neutral``: the chain's own whitened residual on ``mask`` (flattened), which a single start at the
+    candidate's neutral values (where it changes nothing) would evaluate again."""
     before, after = split_chain(chain, cand.name)
     pre = apply_all(before, prob.base, prob.ctx) if pre is None else pre
     ctx = prob.ctx
@@ -315,7 +317,11 @@ def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: i
     # Starts strictly inside the bounds: a start on a bound can stall the iteration there.
     inset = 0.01 * (cand.hi - cand.lo)
     starts = [np.clip(x0, cand.lo + inset, cand.hi - inset) for x0 in (cand.starts if starts is None else starts)]
-    tried = [(x0, fun(x0)) for x0 in starts]
+    neutral = np.array([EFFECTS[cand.name].params[k] for k in cand.keys], float)
+    if r_neutral is not None and not reshapes and len(starts) == 1 and np.array_equal(starts[0], neutral):
+        tried = [(starts[0], r_neutral)]
+    else:
+        tried = [(x0, fun(x0)) for x0 in starts]
     x0, r0 = min(tried, key=lambda t: float(t[1] @ t[1]))
     x, r, J = _gauss_newton(fun, x0, cand.lo, cand.hi, affine=EFFECTS[cand.name].linear and not reshapes,
                             max_iter=max_iter, r0=r0)

@@ -260,8 +260,11 @@ def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negli
         if not new:
             break
         blobs += new
+        before = fit_mask()
         for b in new:
             used &= ~ndimage.binary_dilation(b["mask"], iterations=2)
+        if np.array_equal(fit_mask(), before):
+            continue  # the misfits lie outside the fit lines: the global effects' problem is unchanged
         fits, rows = selector.run(fit_mask(), start=fits)
         table += rows
     return _Found(fits, blobs, used, table, fit_prob, fit_mask())

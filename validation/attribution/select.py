@@ -97,6 +97,15 @@ class _Selector:
         x = self.warm.get(cand.label)
         return None if x is None or len(cand.starts) < 2 else [x]
 
+    def _from_every_start(self, fit: _Fit, ssr0: float, mask, k_before: int) -> _Fit:
+        """The candidate fitted again from its own starts and its warm one; the better of that and ``fit``."""
+        again = _fit(self.prob, self.chain, fit.cand, mask, starts=[*fit.cand.starts, fit.x])
+        if again.ssr >= fit.ssr:
+            return fit
+        self._score(again, ssr0, mask, k_before)
+        self.warm[fit.cand.label] = again.x
+        return again
+
     def _pres(self, todo) -> dict[str, np.ndarray]:
         """The chain's effects before each candidate applied to the model's cube, once for each distinct part."""
         parts = {repr(tuple(b)): b for b in (split_chain(self.chain, c.name)[0] for c in todo)}
@@ -164,7 +173,9 @@ class _Selector:
         table = []
         for rnd in range(self.max_effects):
             k_before = sum(len(f.x) for f in self.fits)
-            ssr0 = prob.ssr(self.chain, mask)[0]
+            ssr0, _, w0 = prob.ssr(self.chain, mask)
+            r_neutral = w0[mask].ravel()
+            del w0
             chi2 = ssr0 / max(n - k_before, 1)
             if self.stop_at_noise and chi2 <= 1.0 + 3.0 * math.sqrt(2.0 / n):
                 break
@@ -177,18 +188,22 @@ class _Selector:
 
             def fit_one(cand):
                 before = tuple(split_chain(self.chain, cand.name)[0])
-                fit = _fit(prob, self.chain, cand, mask, starts=self._warm_start(cand), pre=pres[repr(before)])
+                fit = _fit(prob, self.chain, cand, mask, starts=self._warm_start(cand), pre=pres[repr(before)],
+                           r_neutral=r_neutral)
                 self._score(fit, ssr0, mask, k_before)
                 return fit
 
+            warmed = {c.label for c in todo if self._warm_start(c) is not None}
             scored = parallel_map(fit_one, todo, self.workers)
             pres.clear()  # the cubes go before the winner's refits
             self.warm.update({f.cand.label: f.x for f in scored})
             scored.sort(key=lambda f: -f.delta_bic)
             winner = None
-            for fit in scored:
+            for i, fit in enumerate(scored):
                 if fit.delta_bic <= self.bic_threshold:
                     break
+                if fit.cand.label in warmed:  # before it is chosen, from every start: not a basin left behind
+                    fit = scored[i] = self._from_every_start(fit, ssr0, mask, k_before)
                 if not self._relevant(fit, ssr0, mask):
                     continue
                 if self.negligible is not None and self.negligible(fit.cand.name, fit.cand.params(fit.x)):
