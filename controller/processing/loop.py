@@ -189,7 +189,10 @@ def twin_setup(record: Path) -> TwinSetup:
     model_ctx = render.build_context(rec)
     radiance = np.asarray(envi.open_cube(record / "sim" / "radiance.hdr"), np.float32)
     ctx = effects_context(rec, inst, model_ctx, record / "sim", radiance)
-    noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(), model_ctx.seed)
+    # float32, as the counts cubes the loop holds (their integers are exact in it): the full panorama's cubes
+    # are 0.4 GB each in float32, 0.8 GB in float64.
+    noise = line_noise(np.arange(rec.lines), inst.pixels_per_line, model_ctx.covariance(),
+                       model_ctx.seed).astype(np.float32)
     return TwinSetup(rec, inst, model_ctx, radiance, ctx, noise)
 
 
@@ -209,8 +212,8 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> Lo
     twin = twin_setup(record)
     rec, inst, model_ctx, twin_radiance, ctx, noise = (twin.rec, twin.inst, twin.model_ctx, twin.radiance,
                                                        twin.ctx, twin.noise)
-    measured = np.asarray(rec.cube, np.float64)
-    synthetic = np.asarray(envi.open_cube(record / "sim" / "raw.hdr"), np.float64)
+    measured = np.asarray(rec.cube, np.float32)
+    synthetic = np.asarray(envi.open_cube(record / "sim" / "raw.hdr"), np.float32)
     candidates = [c for c in ALL if rerender or c != "sun_azimuth"]
     def rerendered(name, params):
         from dataclasses import replace

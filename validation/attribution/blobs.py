@@ -159,28 +159,28 @@ def _shaded_shares(prob: _Problem, region, wr, above, spec, per_pixel: float, dr
     return np.where(keep, c, 0.0), np.where(keep, b, 0.0), gain
 
 
-def _blob_fill(blob: dict, m: np.ndarray, model: np.ndarray, signal: np.ndarray, ctx: Context) -> dict:
-    """The blob's spectrum and its patch on the model, on these cubes' bands (the coverage found stays)."""
+def _blob_fill(blob: dict, m: np.ndarray, model: np.ndarray, noise: np.ndarray | None, ctx: Context) -> dict:
+    """The blob's spectrum and its patch on the model (``values``: the counts added at each of its region's
+    pixels), on these cubes' bands (the coverage found stays). ``noise``: the model's noise (None: none)."""
     region, cover = blob["region"], blob["cover"]
     c = cover[:, None]
     c2 = float((cover * cover).sum())
     ls = np.nonzero(blob["mask"])[0]
     bias = ctx.bias_cube(m.shape[0])[ls, 0].mean(axis=0) if ctx.bias.ndim == 2 else ctx.bias
+    model_r = np.asarray(model[region], float)
+    signal_r = model_r - noise[region] if noise is not None else model_r
+    m_r = np.asarray(m[region], float)
     if blob["kind"] == "shaded":  # pixel = bias + (1 - c) S + b o'
         b = blob["bright"][:, None]
-        above = signal[region] - np.broadcast_to(ctx.bias_cube(m.shape[0]), m.shape)[region]
-        own = (b * (m[region] - model[region] + c * above)).sum(axis=0) / float((b * b).sum())
-        patch = np.zeros(m.shape)
-        patch[region] = b * own - c * above
+        above = signal_r - np.broadcast_to(ctx.bias_cube(m.shape[0]), m.shape)[region]
+        own = (b * (m_r - model_r + c * above)).sum(axis=0) / float((b * b).sum())
         level = float(blob["bright"].sum() / max(cover.sum(), 1e-12))  # the object's light per unit of cover
-        return {"patch": patch, "counts": bias + level * own, "spectrum": ctx.gain * level * own}
+        return {"values": b * own - c * above, "counts": bias + level * own, "spectrum": ctx.gain * level * own}
     if blob["kind"] == "occluding":  # pixel = (1 - c) model + c o
-        spec = (c * (m[region] - (model[region] - signal[region]) - (1 - c) * signal[region])).sum(axis=0) / c2
-        d = spec - signal[region]
+        spec = (c * (m_r - (model_r - signal_r) - (1 - c) * signal_r)).sum(axis=0) / c2
+        d = spec - signal_r
     else:  # pixel = model + c a
-        spec = (c * (m[region] - model[region])).sum(axis=0) / c2
+        spec = (c * (m_r - model_r)).sum(axis=0) / c2
         d = np.broadcast_to(spec, (int(region.sum()), m.shape[2]))
-    patch = np.zeros(m.shape)
-    patch[region] = c * d
     spectrum = ctx.gain * (spec - bias) if blob["kind"] == "occluding" else ctx.gain * spec
-    return {"patch": patch, "counts": spec, "spectrum": spectrum}
+    return {"values": c * d, "counts": spec, "spectrum": spectrum}

@@ -124,7 +124,7 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     beside = _with_nuisance(found.fit_prob, found.fits, cands, found.fit_mask)
     alts = beside[:len(found.fits)] if beside else [None] * len(found.fits)
     effects = [_effect_entry(f, inp.ctx_full, a) for f, a in zip(found.fits, alts)]
-    effects += [_object_entry(b, fill, after.model_full) for b, fill in zip(found.blobs, after.fills)]
+    effects += [_object_entry(b, fill) for b, fill in zip(found.blobs, after.fills)]
     if "noise" in candidates:
         nt = _noise_test(prob, inp.m, inp.ctx, settings.bic_threshold)
         diagnostics["noise_test"] = nt
@@ -168,12 +168,18 @@ class _Inputs:
         return dataclasses.replace(self, ctx_full=full, ctx=full.select_bands(self.fit_bands))
 
 
+def _floating(a) -> np.ndarray:
+    """``a`` as float32 if it is float32 (a full panorama's cubes are held so; every fit works in float64 on
+    copies), else as float64."""
+    a = np.asarray(a)
+    return a if a.dtype == np.float32 else a.astype(np.float64, copy=False)
+
+
 def _inputs(measured_counts, synthetic_counts, ctx: Context, candidates, edge_lines: int, synthetic_noise,
             valid, bands, pixel_variance, pixel_covariance) -> _Inputs:
     """``attribute``'s arguments checked (a ValueError naming the one that is wrong) and cut to the fitted bands."""
-    m_full = np.asarray(measured_counts, np.float64)
-    s_full = np.asarray(synthetic_counts, np.float64)
-    noise_full = None if synthetic_noise is None else np.asarray(synthetic_noise, np.float64)
+    m_full, s_full = _floating(measured_counts), _floating(synthetic_counts)
+    noise_full = None if synthetic_noise is None else _floating(synthetic_noise)
     if m_full.shape != s_full.shape or m_full.ndim != 3:
         raise ValueError(f"measured {m_full.shape} and synthetic {s_full.shape} must be the same "
                          f"(lines, samples, bands)")
@@ -272,12 +278,12 @@ def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negli
 
 @dataclass(frozen=True)
 class _After:
-    """The twin with the chosen effects and the blobs' fills (``model_after_full``, every band), its whitened
-    residual on the fitted bands, and chi2/dof before and after."""
+    """The twin with the chosen effects and the blobs' fills (``model_after_full``, every band), the fills as
+    ``patches`` (each blob's region and the counts added there, every band), its whitened residual on the
+    fitted bands, and chi2/dof before and after."""
 
-    model_full: np.ndarray       #: the twin with the global effects only
-    patch_full: np.ndarray       #: the blobs' fills, added to it
     model_after_full: np.ndarray
+    patches: list
     w_before: np.ndarray
     w_after: np.ndarray
     chi2_before: float
@@ -290,30 +296,42 @@ class _After:
 def _after(inp: _Inputs, prob: _Problem, found: _Found) -> _After:
     chain = [f.pair for f in found.fits]
     noise = inp.noise_full
-    model_full = apply_all(chain, inp.s_full - noise if noise is not None else inp.s_full, inp.ctx_full)
+    model = apply_all(chain, inp.s_full - noise if noise is not None else inp.s_full, inp.ctx_full)
     if noise is not None:
-        model_full += noise
-    signal_full = model_full - noise if noise is not None else model_full
-    above_full = signal_full - inp.ctx_full.bias_cube(inp.m_full.shape[0])
-    patch_full = np.zeros(inp.m_full.shape)
+        model += noise
     fills, objects = [], []
-    for b in found.blobs:
-        fill = _blob_fill(b, inp.m_full, model_full, signal_full, inp.ctx_full)
-        patch_full += fill["patch"]
-        objects.append(object_patch(fill["patch"], b["region"], above_full))
-        fills.append({k: v for k, v in fill.items() if k != "patch"})  # a full cube each: in patch_full now
-    model_after_full = model_full + patch_full
+    for b in found.blobs:  # each on the twin with the global effects alone
+        fill = _blob_fill(b, inp.m_full, model, noise, inp.ctx_full)
+        fill["model_counts"] = model[b["mask"]].mean(axis=0)
+        fills.append(fill)
+        objects.append(_object_of(b["region"], fill["values"], model, noise, inp.ctx_full))
+    patches = [(b["region"], fill.pop("values")) for b, fill in zip(found.blobs, fills)]
+    for region, values in patches:
+        model[region] += values
     valid, bands = inp.valid, inp.m.shape[2]
     n_all = int(valid.sum()) * bands
     ssr_before, _, w_before = prob.ssr([], valid)
-    w_after = prob.white(inp.m - model_after_full[:, :, inp.fit_bands])
+    w_after = prob.white(inp.m - model[:, :, inp.fit_bands])
     ssr_after = float((w_after[valid] ** 2).sum()) + prob.correction(chain, valid)[0]
     k_total = sum(len(f.x) for f in found.fits) + len(found.blobs) * (bands + 3)
-    return _After(model_full, patch_full, model_after_full, w_before, w_after, float(ssr_before / n_all),
+    return _After(model, patches, w_before, w_after, float(ssr_before / n_all),
                   float(ssr_after / max(n_all - k_total, 1)), k_total, fills, objects)
 
 
-def _object_entry(b: dict, fill: dict, model_full: np.ndarray) -> Finding:
+def _object_of(region: np.ndarray, values: np.ndarray, model: np.ndarray, noise, ctx: Context):
+    """A blob's patch on its bounding box (``sim.object_patch``), and the twin's signal there."""
+    ls, ss = np.nonzero(region)
+    box = (slice(int(ls.min()), int(ls.max()) + 1), slice(int(ss.min()), int(ss.max()) + 1))
+    patch = np.zeros((box[0].stop - box[0].start, box[1].stop - box[1].start, values.shape[1]))
+    patch[region[box]] = values
+    lines, _, bands = model.shape
+    bias = np.broadcast_to(ctx.bias_cube(lines), (lines, 1, bands))[box[0]]
+    above = model[box] - (0.0 if noise is None else noise[box]) - bias
+    found = object_patch(patch, region[box], above)
+    return dataclasses.replace(found, line0=found.line0 + box[0].start, sample0=found.sample0 + box[1].start)
+
+
+def _object_entry(b: dict, fill: dict) -> Finding:
     """A localised misfit's entry: where and how large, its fill's spectrum and its contrast to the model."""
     return Finding("missing_object",
                    params={"line": b["line"], "sample": b["sample"], "area_px": b["area_px"],
@@ -323,7 +341,7 @@ def _object_entry(b: dict, fill: dict, model_full: np.ndarray) -> Finding:
                              "sample": (float(b["samples"][0]), float(b["samples"][1]))},
                    delta_bic=b["delta_bic"],
                    provenance={"kind": b["kind"], "spectrum_radiance": fill["spectrum"].tolist(),
-                               "contrast_counts": (fill["counts"] - model_full[b["mask"]].mean(axis=0)).tolist()
+                               "contrast_counts": (fill["counts"] - fill["model_counts"]).tolist()
                                if b["kind"] != "added" else fill["counts"].tolist()})
 
 
@@ -354,7 +372,11 @@ def _residual_report(inp: _Inputs, prob: _Problem, found: _Found, after: _After,
     w_test, chi2_test = after.w_after, after.chi2_after
     if beside:
         extra = beside[len(found.fits):]
-        w_test = prob.white(m - prob.model([f.pair for f in beside]) - after.patch_full[:, :, inp.fit_bands])
+        beside_model = prob.model([f.pair for f in beside])
+        for region, values in after.patches:
+            beside_model[region] += values[:, inp.fit_bands]
+        w_test = prob.white(m - beside_model)
+        del beside_model
         chi2_test = float((w_test[valid] ** 2).sum()) / max(n_all - after.k_total - sum(len(f.x) for f in extra), 1)
         diagnostics["nuisance"] = [{"name": f.cand.name, "params": f.cand.params(f.x)} for f in extra]
     unexplained = _unexplained(w_test, resid_after, chi2_test, ctx, valid, diag_after, bias_cov_white)
