@@ -7,10 +7,10 @@ Usage: ``python benchmarks/cycle.py [--quick] [--truth FILE] [--seed N] [--worke
   spectrometer, as ``microscene demo --full`` collects it. The truth world's pre-render is the emulator's
   work, not the station's (a real spectrometer images the real site): it is timed apart
   (``truth_prerender_s``, from the launcher's call that starts the emulated clock once the world is ready) and
-  left out of ``collect_s`` and of the sum. At the full size it is traced at ``--truth-subsamples`` (default 2)
-  x 2 sub-samples per pixel instead of the truth world's 8 x 8 (16 background rays each): in one process the
-  truth world's own pre-render of the full panorama takes longer than the hour it feeds; the twin,
-  the record's size and every processing stage are unchanged by it.
+  left out of ``collect_s`` and of the sum. It is traced at the truth world's own 8 x 8 sub-samples per pixel
+  (16 background rays each; ``--truth-subsamples`` sets fewer), on every core: at 2 x 2 its own sampling
+  noise, which no floor of the twin's holds, left the quick view's error after at 1.67 x the floor (1.06 x at
+  8 x 8) and a white panel fitted 2 % dark.
 * the processing queue's own steps (``controller.processing.queue.step_functions``, run by
   ``controller.processing.queue.process`` as ``microscene process RECORD`` runs them): ``render`` (the twin on a Dask
   LocalCluster of ``--workers``), ``site_model``, ``calibrate``, ``validate``, ``loop``, ``learn``, each timed
@@ -114,13 +114,11 @@ def main() -> int:
     ap.add_argument("--truth", type=Path, default=None, help="truth profile (default: the thesis's)")
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--truth-subsamples", type=int, default=None,
-                    help="the truth world's rays per pixel edge (default: 2 at the full size, its own 8 at --quick)")
+                    help="the truth world's rays per pixel edge (default: its own, 8)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="render workers (default: CPU count)")
     ap.add_argument("--keep", type=Path, default=None, help="runs folder to keep the record in (default: a temp)")
     args = ap.parse_args()
     args.truth = args.truth or config_path("truth", "thesis.toml")
-    if args.truth_subsamples is None and not args.quick:
-        args.truth_subsamples = 2
     log = demo.Progress(len(STAGES)).say
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = args.keep or Path(tmp)
@@ -140,10 +138,13 @@ def main() -> int:
     print(f"truth_prerender_s={prerender:.1f}")
     for name in STAGES:
         print(f"{name}_s={times[name]:.1f}")
-    # Summed over this process and its children (the emulators while collecting, workers while processing).
-    print(f"collect_peak_rss_gb={collect_mem.peak / 1e9:.2f}")
+    # The hour's own processes: the station's collection (this process; the emulated devices and their truth
+    # world, which stand in for the instrument and the site, are printed apart) and the processing (this
+    # process and any workers it starts).
+    print(f"collect_with_emulators_peak_rss_gb={collect_mem.peak / 1e9:.2f}")
+    print(f"collect_peak_rss_gb={collect_mem.peak_self / 1e9:.2f}")
     print(f"processing_peak_rss_gb={process_mem.peak / 1e9:.2f}")
-    print(f"peak_rss_gb={max(collect_mem.peak, process_mem.peak) / 1e9:.2f}")
+    print(f"peak_rss_gb={max(collect_mem.peak_self, process_mem.peak) / 1e9:.2f}")
     print(f"hour_total_s={sum(times[n] for n in STAGES):.1f}")
     return 0
 

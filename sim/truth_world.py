@@ -46,9 +46,12 @@ Pure computation: no files, sockets or clocks. The emulator's adapter calls
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from sim import atmosphere as atmos
 from sim.effects import check_params, spectral_values
@@ -258,12 +261,20 @@ class TruthWorld:
                             sky_rays=spec.sky_rays)
         out = np.empty((n_fine, self.samples, self.bands), np.float32)
         step = 32
-        for lo in range(0, n_fine, step):
+        done = [0]
+
+        def chunk(lo: int) -> None:
             idx = list(range(lo, min(n_fine, lo + step)))
             rad = render_lines(ctx, idx)["radiance"]           # (n, samples * f, bands)
             out[lo:lo + len(idx)] = rad.reshape(len(idx), self.samples, f, self.bands).mean(axis=2)
+            done[0] += len(idx)
             if log:
-                log(f"truth world: {lo + len(idx)}/{n_fine} fine lines (sun at +{after_s:.0f} s)")
+                log(f"truth world: {done[0]}/{n_fine} fine lines (sun at +{after_s:.0f} s)")
+
+        # Threads: the tracer's and the shading's kernels release the GIL, and each line depends on its index
+        # alone, so the panorama is the same whatever the order. One BLAS thread each, as the twin's render.
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            list(pool.map(chunk, range(0, n_fine, step)))
         return out
 
     def _integrate(self, centre_deg: np.ndarray, t_s: float = 0.0) -> np.ndarray:
