@@ -380,3 +380,58 @@ def test_a_missing_object_with_lit_and_shaded_faces_is_found_whole():
     assert found.interval["sample"][0] <= cs <= found.interval["sample"][1]
     assert within_floor(result)
     assert not result.unexplained["flag"], result.unexplained["description"]
+
+
+def test_candidates_fitted_on_threads_find_what_one_thread_finds():
+    """A round's candidates are fitted side by side on threads: the effects, their values and intervals and
+    the residual left are those of the same search on one thread."""
+    measured, synthetic, noise = collection(31, [("stray_light", {"counts": 6.0}),
+                                                 ("material_scale", {"material": "pine_top", "factor": 1.2})])
+    ctx, _, _ = scene()
+    one = attribute(measured, synthetic, ctx, synthetic_noise=noise, settings=SearchSettings(workers=1))
+    two = attribute(measured, synthetic, ctx, synthetic_noise=noise, settings=SearchSettings(workers=2))
+    assert [e.name for e in two.effects] == [e.name for e in one.effects]
+    for a, b in zip(one.effects, two.effects):
+        assert b.material == a.material
+        for k, v in a.numeric_params().items():
+            assert b.numeric_params()[k] == pytest.approx(v, rel=1e-9, abs=1e-9), (a.name, k)
+        for k, (lo, hi) in a.interval.items():
+            assert b.interval[k] == pytest.approx((lo, hi), rel=1e-9, abs=1e-9), (a.name, k)
+    assert two.chi2_dof_after == pytest.approx(one.chi2_dof_after, rel=1e-12)
+
+
+def test_a_float32_collection_is_attributed_as_its_float64_copy():
+    """The loop holds a full panorama's counts in float32 (integers, exact in it): the search finds what it
+    finds on the same cubes in float64."""
+    measured, synthetic, noise = collection(32, [("stray_light", {"counts": 7.0})])
+    ctx, _, _ = scene()
+    wide = attribute(measured, synthetic, ctx, synthetic_noise=noise)
+    narrow = attribute(measured.astype(np.float32), synthetic.astype(np.float32), ctx,
+                       synthetic_noise=noise.astype(np.float32))
+    assert [e.name for e in narrow.effects] == [e.name for e in wide.effects] == ["stray_light"]
+    assert narrow.effects[0].effect_params()["counts"] == pytest.approx(
+        wide.effects[0].effect_params()["counts"], rel=1e-5)
+    assert narrow.chi2_dof_after == pytest.approx(wide.chi2_dof_after, rel=1e-5)
+
+
+def test_fit_lines_keep_blocks_with_their_margins_and_dark_lines_spread_over_each_region(monkeypatch):
+    """The lines a large scan is fitted on: ``k`` blocks centred in ``k`` equal parts of the open block, each
+    with its margins kept but not fitted, and ``FIT_DARK_LINES`` of each dark region evenly spaced (both ends
+    of each region among them), all fitted."""
+    from validation.attribution import select
+
+    closed = np.zeros(400, bool)
+    closed[:50] = closed[-50:] = True
+    valid = np.ones((400, 10), bool)
+    monkeypatch.setattr(select, "FIT_PX", 400)
+    monkeypatch.setattr(select, "FIT_BLOCK_LINES", 20)
+    monkeypatch.setattr(select, "FIT_MARGIN_LINES", 5)
+    monkeypatch.setattr(select, "FIT_DARK_LINES", 6)
+    keep, fitted = select.fit_lines(closed, valid)
+    dark = keep[closed[keep]]
+    assert len(dark) == 12 and {0, 49, 350, 399} <= set(dark.tolist())
+    open_kept, open_fitted = keep[~closed[keep]], keep[fitted & ~closed[keep]]
+    assert len(open_fitted) == 2 * 20 and len(open_kept) == 2 * (20 + 2 * 5)
+    assert fitted[closed[keep]].all()
+    monkeypatch.setattr(select, "FIT_PX", 10 ** 6)
+    assert select.fit_lines(closed, valid) is None  # a small scan: every line
