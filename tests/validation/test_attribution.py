@@ -380,6 +380,14 @@ def test_a_missing_object_with_lit_and_shaded_faces_is_found_whole():
     assert found.interval["sample"][0] <= cs <= found.interval["sample"][1]
     assert within_floor(result)
     assert not result.unexplained["flag"], result.unexplained["description"]
+    # The object's patch, on its box, is what the twin after adds to the twin: the site model carries it so.
+    (patch,) = result.objects
+    added = result.model_counts_after - synthetic
+    assert np.allclose(added[patch.box], patch.counts, atol=1e-3)
+    outside = np.ones(added.shape[:2], bool)
+    outside[patch.box] = False
+    assert np.abs(added[outside]).max() < 1e-9
+    assert patch.box[0].start <= cl < patch.box[0].stop and patch.box[1].start <= cs < patch.box[1].stop
 
 
 def test_candidates_fitted_on_threads_find_what_one_thread_finds():
