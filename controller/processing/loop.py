@@ -99,7 +99,7 @@ def write_objects(out: Path, effects: tuple[Finding, ...], objects: list, **wl) 
 RESAMPLES = 2
 
 
-def sampling_variance(record: Path, model_ctx, r1, bbl: np.ndarray, log, resamples: int = RESAMPLES
+def sampling_variance(model_ctx, r1, bbl: np.ndarray, log, resamples: int = RESAMPLES
                       ) -> SamplingError:
     """The error the twin's own sampling (sub-pixel positions, sky rays) adds to the residual.
 
@@ -113,24 +113,18 @@ def sampling_variance(record: Path, model_ctx, r1, bbl: np.ndarray, log, resampl
     draws = [_blurred(model_ctx, np.asarray(r1, np.float32)[o])]
     log(f"loop: re-rendering the twin {resamples} x with other sampling draws, to know the model's sampling noise")
     for j in range(1, resamples + 1):
-        draws.append(_blurred(model_ctx, _rerender(record, model_ctx, model_ctx.seed + 100_003 * j)[o]))
+        draws.append(_blurred(model_ctx, _rerender(model_ctx, model_ctx.seed + 100_003 * j)[o]))
     return sampling_error(draws, o, np.shape(r1)[:2], inst.gain, bbl, model_ctx.covariance())
 
 
-def _rerender(record: Path, model_ctx, seed: int) -> np.ndarray:
-    """The twin's radiance [float32, as written] rendered again with the draws of another seed."""
+def _rerender(model_ctx, seed: int) -> np.ndarray:
+    """The twin's radiance [float32] rendered again with the draws of another seed, in memory."""
     import dataclasses
     import os
 
     from controller.processing import render
 
-    tmp = record / ".loop-resample"
-    shutil.rmtree(tmp, ignore_errors=True)
-    render.render_to(tmp, dataclasses.replace(model_ctx, seed=seed), workers=os.cpu_count() or 1)
-    try:
-        return np.array(envi.open_cube(tmp / "radiance.hdr"), np.float32)  # as stored; a copy, before the rmtree
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    return render.render_radiance(dataclasses.replace(model_ctx, seed=seed), workers=os.cpu_count() or 1)
 
 
 def _blurred(model_ctx, radiance: np.ndarray) -> np.ndarray:
@@ -224,7 +218,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> Lo
 
     hook = rerendered if rerender else None
     # Fitted on the good bands (the bad ones carry no trustworthy signal, and cost 40 % of the work).
-    samp = sampling_variance(record, model_ctx, twin_radiance, np.asarray(rec.bbl, bool), log)
+    samp = sampling_variance(model_ctx, twin_radiance, np.asarray(rec.bbl, bool), log)
     v, v_shape = samp.pixel_variance, samp.band_shape
     sampling = {"median_sampling_variance": samp.median_over_noise, "p90_sampling_variance": samp.p90_over_noise}
     unsat = unsaturated(measured, synthetic, inst.bit_depth)

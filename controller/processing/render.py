@@ -260,6 +260,25 @@ def _threaded(ctx: RenderContext, chunks, blocks, files, workers: int, log) -> t
     return progress["t_render"], [i for lines in results for i in lines]
 
 
+def render_radiance(ctx: RenderContext, workers: int = 1) -> np.ndarray:
+    """The twin's radiance ``(lines, samples, bands)`` float32 alone, in memory, on ``workers`` threads: what the
+    loop's renders with other draws need (no counts, no truth images, no files; zero where no scene is)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from threadpoolctl import threadpool_limits
+
+    inst = ctx.instrument
+    out = np.zeros((ctx.lines, inst.pixels_per_line, inst.bands), np.float32)
+
+    def store(line, arrays):
+        out[line] = arrays["radiance"]
+
+    chunks = _chunks(ctx, workers, None)
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(max_workers=max(workers, 1)) as pool:
+        list(pool.map(lambda idx: render_lines_to(ctx, idx, store), chunks))
+    return out
+
+
 def render_to(out: Path, ctx: RenderContext, *, workers: int = 1, scheduler: str | None = None,
               chunk_lines: int | None = None, log=None) -> dict:
     """Render ``ctx`` into the folder ``out`` (radiance, raw, truth images). Returns timing figures."""
