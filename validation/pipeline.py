@@ -338,9 +338,31 @@ def _rx_found(pair: _Pair, result, threshold: float) -> dict:
             "count": _rx.count_detections(result.image, threshold)}
 
 
+#: The measured image's RX results of the latest validations in this process, by the image's digest and the
+#: detector's arguments: the closed loop validates its twin after against the same measured image, whose RX
+#: (half the validation's time at the full panorama) is then not made again.
+_MEASURED_RX: dict = {}
+_MEASURED_RX_KEPT = 4
+
+
+def _measured_rx(pair: _Pair, kind: str, make, *args):
+    """``make()`` on the measured image, or what it returned for the same image and arguments before."""
+    import hashlib
+
+    key = (kind, hashlib.blake2b(memoryview(pair.mg).cast("B"), digest_size=16).hexdigest(), pair.mg.shape,
+           *(hashlib.blake2b(np.ascontiguousarray(a).tobytes(), digest_size=16).hexdigest()
+             if isinstance(a, np.ndarray) else a for a in args))
+    hit = _MEASURED_RX.get(key)
+    if hit is None:
+        hit = _MEASURED_RX[key] = make()
+        while len(_MEASURED_RX) > _MEASURED_RX_KEPT:
+            _MEASURED_RX.pop(next(iter(_MEASURED_RX)))
+    return hit
+
+
 def _rx_anomaly(pair: _Pair, n_win: int):
     Wn, St, Bg = pair.cfg["rx_window"], pair.cfg["rx_target"], pair.bands
-    an_m = _rx.rx_local(pair.mg, Wn, St, full_output=True)
+    an_m = _measured_rx(pair, "anomaly", lambda: _rx.rx_local(pair.mg, Wn, St, full_output=True), Wn, St)
     an_s = _rx.rx_local(pair.sg, Wn, St, full_output=True)
     # The measured image sets the threshold for both, so the counts compare like with like.
     thr = _quantile_threshold(an_m.image, pair.cfg["rx_quantile"])
@@ -362,7 +384,7 @@ def _rx_two_step(pair: _Pair, an_m):
     score = np.where(np.isfinite(an_m.image), an_m.image, -np.inf)
     pr, pc = np.unravel_index(int(np.argmax(score)), score.shape)
     b = _rx.target_vector(pair.mg, int(pr), int(pc), Wn, St)
-    mf_m = _rx.rx_matched(pair.mg, b, Wn, St, full_output=True)
+    mf_m = _measured_rx(pair, "matched", lambda: _rx.rx_matched(pair.mg, b, Wn, St, full_output=True), b, Wn, St)
     mf_s = _rx.rx_matched(pair.sg, b, Wn, St, full_output=True)
     thr = _quantile_threshold(mf_m.image, pair.cfg["rx_quantile"])
     found_m, found_s = _rx_found(pair, mf_m, thr), _rx_found(pair, mf_s, thr)

@@ -48,3 +48,22 @@ def test_figures_are_png_and_report_is_self_contained(result):
     assert page.count("data:image/png;base64,") == len(figures)
     assert "<h2>Closed loop</h2><p id='loop'>x</p>" in page
     assert "src=\"http" not in page
+
+
+def test_the_measured_images_rx_is_made_once_for_one_image_and_again_for_another(result, monkeypatch):
+    """The closed loop validates its twin after against the measured image the validation already took: that
+    image's RX comes from the first run (same figures), and another measured image's is its own."""
+    from validation import pipeline, rx
+
+    (metrics, _), (m, s, wl, bbl, mat, names) = result
+    calls = []
+    real = rx.rx_local
+    monkeypatch.setattr(rx, "rx_local", lambda cube, *a, **k: calls.append(cube.shape) or real(cube, *a, **k))
+    pipeline._MEASURED_RX.clear()
+    first, _ = validate_pair(m, s, wl, bbl, mat, names, quick=True, seed=0)
+    again, _ = validate_pair(m, s * 1.01, wl, bbl, mat, names, quick=True, seed=0)
+    assert len(calls) == 3  # measured once, each synthetic once
+    assert again["rx"]["anomaly"]["threshold"] == first["rx"]["anomaly"]["threshold"] \
+        == metrics["rx"]["anomaly"]["threshold"]
+    other, _ = validate_pair(s, m, wl, bbl, mat, names, quick=True, seed=0)
+    assert len(calls) == 5 and other["rx"]["anomaly"]["threshold"] != first["rx"]["anomaly"]["threshold"]
