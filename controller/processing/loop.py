@@ -236,12 +236,14 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> Lo
     out = record / "loop"
     out.mkdir(exist_ok=True)
     after_counts = np.clip(np.rint(result.model_counts_after), 0, 2 ** inst.bit_depth - 1).astype(np.uint16)
+    result.model_counts_after = None  # a float64 cube at the full panorama: the validation below needs room
     wl = dict(wavelength_nm=inst.band_center_nm, fwhm_nm=inst.band_fwhm_nm, bbl=rec.bbl)
     envi.write_cube(out / "raw.hdr", after_counts, description="microscene twin with the fitted effects", **wl)
     closed = rec.shutter_closed
     meas_rad, _ = calibrate(measured, closed, inst.gain, rec.bbl, bit_depth=inst.bit_depth)
     before_rad, _ = calibrate(synthetic, closed, inst.gain, rec.bbl, bit_depth=inst.bit_depth)
     after_rad, _ = calibrate(after_counts, closed, inst.gain, rec.bbl, bit_depth=inst.bit_depth)
+    del measured, synthetic
     envi.write_cube(out / "calibrated.hdr", after_rad, description="calibrated twin with the fitted effects", **wl)
     open_ = ~closed
     bbl = rec.bbl
