@@ -285,10 +285,9 @@ def split_chain(chain: list, name: str) -> tuple[list, list]:
     return [e for e in chain if ORDER.index(e[0]) <= pos], [e for e in chain if ORDER.index(e[0]) > pos]
 
 
-def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: int = 8, starts=None,
+def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: int = 8,
          pre: np.ndarray | None = None, r_neutral: np.ndarray | None = None) -> _Fit:
     """Bounded least squares of ``cand``'s parameters on top of ``chain`` (held fixed), on ``mask`` pixels.
-    ``starts``: where to start instead of the candidate's own starts (the fit's optimum in an earlier round);
     ``pre``: the chain's effects before the candidate applied to ``prob.base``, when already made;
     ``r_neutral``: the chain's own whitened residual on ``mask`` (flattened), which a single start at the
     candidate's neutral values (where it changes nothing) would evaluate again."""
@@ -316,7 +315,7 @@ def _fit(prob: _Problem, chain: list, cand: _Cand, mask: np.ndarray, max_iter: i
 
     # Starts strictly inside the bounds: a start on a bound can stall the iteration there.
     inset = 0.01 * (cand.hi - cand.lo)
-    starts = [np.clip(x0, cand.lo + inset, cand.hi - inset) for x0 in (cand.starts if starts is None else starts)]
+    starts = [np.clip(x0, cand.lo + inset, cand.hi - inset) for x0 in cand.starts]
     neutral = np.array([EFFECTS[cand.name].params[k] for k in cand.keys], float)
     if r_neutral is not None and not reshapes and len(starts) == 1 and np.array_equal(starts[0], neutral):
         tried = [(starts[0], r_neutral)]

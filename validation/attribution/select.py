@@ -88,23 +88,6 @@ class _Selector:
         self.bic_threshold, self.min_chi2_gain = settings.bic_threshold, settings.min_chi2_gain
         self.max_effects = settings.max_effects
         self.workers = settings.workers or os.cpu_count() or 1
-        #: Each candidate's optimum in the latest round it was fitted: where its next fit starts.
-        self.warm: dict[str, np.ndarray] = {}
-
-    def _warm_start(self, cand) -> list | None:
-        """One start, at the candidate's last optimum, for a candidate of several starts fitted before: the
-        effects added since move its optimum a little, not to another basin. None: its own starts."""
-        x = self.warm.get(cand.label)
-        return None if x is None or len(cand.starts) < 2 else [x]
-
-    def _from_every_start(self, fit: _Fit, ssr0: float, mask, k_before: int) -> _Fit:
-        """The candidate fitted again from its own starts and its warm one; the better of that and ``fit``."""
-        again = _fit(self.prob, self.chain, fit.cand, mask, starts=[*fit.cand.starts, fit.x])
-        if again.ssr >= fit.ssr:
-            return fit
-        self._score(again, ssr0, mask, k_before)
-        self.warm[fit.cand.label] = again.x
-        return again
 
     def _pres(self, todo) -> dict[str, np.ndarray]:
         """The chain's effects before each candidate applied to the model's cube, once for each distinct part."""
@@ -159,7 +142,7 @@ class _Selector:
         for train, test in (folds, folds[::-1]):
             if not train.any() or not test.any():
                 return float("nan")
-            f = _fit(prob, self.chain, fit.cand, train, max_iter=4, starts=[fit.x])
+            f = _fit(prob, self.chain, fit.cand, train, max_iter=4)
             gain += prob.ssr(self.chain, test)[0] - prob.ssr(self.chain + [f.pair], test)[0]
         return gain
 
@@ -188,22 +171,17 @@ class _Selector:
 
             def fit_one(cand):
                 before = tuple(split_chain(self.chain, cand.name)[0])
-                fit = _fit(prob, self.chain, cand, mask, starts=self._warm_start(cand), pre=pres[repr(before)],
-                           r_neutral=r_neutral)
+                fit = _fit(prob, self.chain, cand, mask, pre=pres[repr(before)], r_neutral=r_neutral)
                 self._score(fit, ssr0, mask, k_before)
                 return fit
 
-            warmed = {c.label for c in todo if self._warm_start(c) is not None}
             scored = parallel_map(fit_one, todo, self.workers)
             pres.clear()  # the cubes go before the winner's refits
-            self.warm.update({f.cand.label: f.x for f in scored})
             scored.sort(key=lambda f: -f.delta_bic)
             winner = None
-            for i, fit in enumerate(scored):
+            for fit in scored:
                 if fit.delta_bic <= self.bic_threshold:
                     break
-                if fit.cand.label in warmed:  # before it is chosen, from every start: not a basin left behind
-                    fit = scored[i] = self._from_every_start(fit, ssr0, mask, k_before)
                 if not self._relevant(fit, ssr0, mask):
                     continue
                 if self.negligible is not None and self.negligible(fit.cand.name, fit.cand.params(fit.x)):
