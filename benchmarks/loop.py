@@ -10,8 +10,8 @@ Usage: ``python benchmarks/loop.py [RECORD] [--full] [--truth FILE]``
   with the effect library's own operators (a textured material scene, dark
   lines at both ends, board-correlated noise, the thesis's stray light,
   defocus and a brighter material injected). No full record is rendered here:
-  a full render and truth world take far longer than the loop itself. At this size the forward search
-  screens on blocks of whole lines (``validation.attribution.SCREEN_PX``) and refits on every pixel.
+  a full render and truth world take far longer than the loop itself. At this size the global effects are
+  searched and fitted on blocks of whole lines (``validation.attribution.fit_lines``, above ``FIT_PX``).
   Goal <= 600 s.
 
 Prints ``name=value`` lines; the headline ``loop_demo_s`` last.

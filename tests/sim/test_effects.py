@@ -256,7 +256,7 @@ def test_bad_truth_profile_names_the_key():
                                          ("stray_light", {"counts": 5.0}),
                                          ("material_scale", {"material": "pine_top", "factor": 1.2})])
 def test_a_context_cut_to_some_lines_applies_the_same_effect_on_them(name, params):
-    """Every dark line and a block of open ones, as the attribution's screening cuts a scan: the lines keep
+    """Every dark line and a block of open ones, as the attribution's fit lines cut a scan: the lines keep
     their numbers, so the drift between the dark regions is the same line for line."""
     ctx = context()
     cube = counts(ctx)
