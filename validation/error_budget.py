@@ -84,9 +84,12 @@ SAMPLING_BLOCK_LINES = 64
 
 
 def sampling_error(draws: list[np.ndarray], open_lines: np.ndarray, image_shape: tuple[int, int],
-                   gain: np.ndarray, bbl: np.ndarray, noise_covariance: np.ndarray) -> SamplingError:
+                   gain: np.ndarray, bbl: np.ndarray, noise_covariance: np.ndarray,
+                   valid: np.ndarray | None = None) -> SamplingError:
     """The sampling error of one render from k + 1 renders of the open lines with other draws
     (``draws``: each ``(open lines, samples, bands)`` [W m-2 sr-1 um-1], as the counts see them; float32 will do).
+    ``valid`` ``(lines, samples)``: the pixels the floor's variance is the mean over, those
+    :func:`radiance_error` is taken over (default all), so that an error and its floor speak of the same pixels.
 
     The spread of the draws at a pixel is one render's sampling variance, which the residual against the world
     carries beyond the noise (the world itself is not sampled); its band shape is the difference of
@@ -97,6 +100,7 @@ def sampling_error(draws: list[np.ndarray], open_lines: np.ndarray, image_shape:
     shape = np.zeros((bands, bands))
     v_open = np.zeros(draws[0].shape[:2])
     floor_sum, count = 0.0, 0
+    use = (np.ones(image_shape, bool) if valid is None else np.asarray(valid, bool))[np.asarray(open_lines, bool)]
     for lo in range(0, n_open, SAMPLING_BLOCK_LINES):
         stack = np.stack([np.asarray(d[lo:lo + SAMPLING_BLOCK_LINES], np.float64) for d in draws])
         dev_rad = (stack - stack.mean(axis=0)) * np.sqrt(k / (k - 1))  # one render's error each
@@ -104,8 +108,9 @@ def sampling_error(draws: list[np.ndarray], open_lines: np.ndarray, image_shape:
         flat = e.reshape(-1, bands)
         shape += flat.T @ flat
         v_open[lo:lo + SAMPLING_BLOCK_LINES] = (e[..., bbl] ** 2).mean(axis=(0, 3))
-        floor_sum += float((dev_rad[..., bbl] ** 2).sum())
-        count += dev_rad[..., bbl].size
+        here = use[lo:lo + SAMPLING_BLOCK_LINES]
+        floor_sum += float((dev_rad[:, here][..., bbl] ** 2).sum())
+        count += dev_rad[:, here][..., bbl].size
     shape /= k * v_open.size
     unit = float(np.diag(shape)[bbl].mean())
     v = np.zeros(image_shape)

@@ -99,7 +99,7 @@ def write_objects(out: Path, effects: tuple[Finding, ...], objects: list, **wl) 
 RESAMPLES = 2
 
 
-def sampling_variance(model_ctx, r1, bbl: np.ndarray, log, resamples: int = RESAMPLES
+def sampling_variance(model_ctx, r1, bbl: np.ndarray, log, resamples: int = RESAMPLES, valid=None
                       ) -> SamplingError:
     """The error the twin's own sampling (sub-pixel positions, sky rays) adds to the residual.
 
@@ -107,14 +107,15 @@ def sampling_variance(model_ctx, r1, bbl: np.ndarray, log, resamples: int = RESA
     own light at high-contrast edges. Renders with other draws measure it (``r1``: the twin's radiance):
     the spread of the k + 1 draws at a pixel is one render's sampling variance, which the residual against
     the world carries beyond the noise (the world itself is not sampled). Its band shape is the difference of
-    neighbouring materials' spectra, nothing like the noise's."""
+    neighbouring materials' spectra, nothing like the noise's. ``valid``: the pixels the error (and so its
+    floor) is taken over."""
     inst = model_ctx.instrument
     o = ~np.asarray(model_ctx.shutter_closed, bool)
     draws = [_blurred(model_ctx, np.asarray(r1, np.float32)[o])]
     log(f"loop: re-rendering the twin {resamples} x with other sampling draws, to know the model's sampling noise")
     for j in range(1, resamples + 1):
         draws.append(_blurred(model_ctx, _rerender(model_ctx, model_ctx.seed + 100_003 * j)[o]))
-    return sampling_error(draws, o, np.shape(r1)[:2], inst.gain, bbl, model_ctx.covariance())
+    return sampling_error(draws, o, np.shape(r1)[:2], inst.gain, bbl, model_ctx.covariance(), valid)
 
 
 def _rerender(model_ctx, seed: int) -> np.ndarray:
@@ -218,11 +219,11 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> Lo
 
     hook = rerendered if rerender else None
     # Fitted on the good bands (the bad ones carry no trustworthy signal, and cost 40 % of the work).
-    samp = sampling_variance(model_ctx, twin_radiance, np.asarray(rec.bbl, bool), log)
-    v, v_shape = samp.pixel_variance, samp.band_shape
-    sampling = {"median_sampling_variance": samp.median_over_noise, "p90_sampling_variance": samp.p90_over_noise}
     unsat = unsaturated(measured, synthetic, inst.bit_depth)
     valid = unsat & scene_pixels(ctx.material, rec.shutter_closed)
+    samp = sampling_variance(model_ctx, twin_radiance, np.asarray(rec.bbl, bool), log, valid=valid)
+    v, v_shape = samp.pixel_variance, samp.band_shape
+    sampling = {"median_sampling_variance": samp.median_over_noise, "p90_sampling_variance": samp.p90_over_noise}
     log(f"loop: attributing the residual ({len(candidates)} candidate effects; the model's sampling adds a median "
         f"{samp.median_over_noise:.2f} x the noise variance per pixel; {int((~unsat).sum())} pixels at or beside "
         f"the ADC's limit and {int((unsat & ~valid).sum())} more of sky left out)")

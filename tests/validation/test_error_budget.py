@@ -50,3 +50,17 @@ def test_the_sky_left_out_is_reported_with_its_ratio_to_the_twin():
     assert out["ratio_by_band"] == pytest.approx([1.25, 1.25])
     assert sky_residual(measured, synthetic, np.zeros((2, 2)), valid, np.array([True, True]),
                         np.array([True, True, True]))["ratio_by_band"] is None
+
+
+def test_the_floor_is_the_mean_over_the_pixels_the_error_is_taken_over():
+    """A pixel left out of the error (the sky, a saturated one) is left out of its floor too."""
+    draws, closed = _draws(lines=8, samples=4, bands=3), np.zeros(8, bool)
+    draws[1][2, 3] += 100.0                                   # one pixel whose draws disagree wildly
+    valid = np.ones((8, 4), bool)
+    valid[2, 3] = False
+    args = (~closed, (8, 4), np.ones(3), np.ones(3, bool), np.eye(3))
+    every = sampling_error(draws, *args)
+    some = sampling_error(draws, *args, valid=valid)
+    stack = np.stack(draws).astype(np.float64)
+    assert some.floor_variance_rad2 == pytest.approx(float(stack.var(axis=0, ddof=1)[valid].mean()), rel=1e-6)
+    assert every.floor_variance_rad2 > 100 * some.floor_variance_rad2
