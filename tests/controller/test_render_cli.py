@@ -72,6 +72,22 @@ def test_twin_has_the_record_shape_and_the_same_bits_with_one_and_two_workers(tm
         assert spy_envi.open(str(a / "sim" / f"{img}.hdr")).shape[:2] == raw.shape[:2]
 
 
+def test_the_loops_renders_in_memory_are_the_twins_radiance_bit_for_bit(tmp_path):
+    """The loop's renders with other draws are made in memory, radiance alone, on threads: with the twin's own
+    seed they are the radiance ``microscene render`` writes."""
+    from controller.processing import render as render_step
+    from controller.record.records import read_record
+
+    rec = make_record(tmp_path / "a")
+    assert render(rec, "--workers", "2").returncode == 0
+    ctx = render_step.build_context(read_record(rec))
+    written = np.asarray(envi.open_cube(rec / "sim" / "radiance.hdr"))
+    for workers in (1, 2):
+        np.testing.assert_array_equal(render_step.render_radiance(ctx, workers=workers), written)
+    other = render_step.render_radiance(dataclasses.replace(ctx, seed=ctx.seed + 1), workers=2)
+    assert not np.array_equal(other, written) and other.dtype == np.float32
+
+
 def test_with_the_sky_cache_the_twin_has_the_same_bits_with_one_and_two_workers_cold_or_warm(tmp_path):
     # Two sites (a record's cache is its site folder's): each casts its texels cold, one in this process, one
     # on two local workers that write their lines straight into the twin's files; then the second renders again
