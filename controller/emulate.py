@@ -39,11 +39,12 @@ def device_configs():
 def emulated_world(args):
     """Device configs on the emulated world's clock, and the spectrometer's scene source (None: its pattern)."""
     from controller.record import clock
-    from controller.collection.collect import emulated_start, weather_clock
+    from controller.collection.collect import emulated_start, fair_weather, weather_clock
 
     cfgs = weather_clock(device_configs(), clock.set_emulated(emulated_start(args)))
     if args.truth is None:
         return cfgs, None
+    cfgs = fair_weather(cfgs)  # the truth world is lit by one irradiance over its scan
     from controller.collection.collection_config import CollectionConfig
     from controller.collection.truth import truth_source_factory
     from sim.instrument import Instrument

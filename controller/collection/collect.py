@@ -332,9 +332,14 @@ def emulated_start(args) -> dt.datetime | None:
 
 
 def fair_weather(cfgs):
-    """Emulator configs whose weather never rains and whose sky is clear: quick runs are tests and demos of
-    the pipeline, which a rain shower would suspend for up to the misfire grace, and whose truth world is lit
-    by one irradiance over its short scan (passing clouds would make the pyranometer disagree with it)."""
+    """Emulator configs whose weather never rains and whose sky is clear.
+
+    Quick runs are tests and demos of the pipeline, which a rain shower would suspend for up to the misfire
+    grace. A truth world, at any size, is lit by one irradiance over its scan: passing clouds would make the
+    pyranometer disagree with it. At the full size (seed 5, cloudiness 0.3) the station read 465 and 474 W m-2
+    108 s apart, 1 % of it cloud; the twin's turbidity, fitted to their mean, left the grass 2 counts too bright
+    in the NIR and 0.9 too dark in the blue after the loop, which took it for a tilted stray light (7.30 counts,
+    its interval [7.23, 7.81] missing the 7.0 injected)."""
     w = cfgs.weather
     return dataclasses.replace(cfgs, weather=dataclasses.replace(
         w, emulator=dataclasses.replace(w.emulator, rain_events_per_day=0.0, cloudiness=0.0)))
@@ -405,7 +410,7 @@ def weather_clock(cfgs, offset_s: float):
 def station(args):
     """(devices, emulators or None) for the command line's choice; the emulators stop on leaving."""
     cfgs = device_configs()
-    if args.quick:
+    if args.quick or (args.emulated and getattr(args, "truth", None) is not None):
         cfgs = fair_weather(cfgs)
     if not args.emulated:
         yield build_devices(cfgs, site_addresses(cfgs)), None
