@@ -406,12 +406,15 @@ def weather_clock(cfgs, offset_s: float):
         w, emulator=dataclasses.replace(w.emulator, clock_offset_s=offset_s)))
 
 
+def station_configs(args, cfgs):
+    """The device configs a collection runs with: fair weather for quick runs and under any truth world."""
+    return fair_weather(cfgs) if args.quick or (args.emulated and getattr(args, "truth", None) is not None) else cfgs
+
+
 @contextlib.contextmanager
 def station(args):
     """(devices, emulators or None) for the command line's choice; the emulators stop on leaving."""
-    cfgs = device_configs()
-    if args.quick or (args.emulated and getattr(args, "truth", None) is not None):
-        cfgs = fair_weather(cfgs)
+    cfgs = station_configs(args, device_configs())
     if not args.emulated:
         yield build_devices(cfgs, site_addresses(cfgs)), None
         return
