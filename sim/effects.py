@@ -104,6 +104,10 @@ class Context:
     #: What an operator derives from this context alone (a material's blurred light), made once per context.
     _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
+    def __getstate__(self):
+        # Sent to another process (a Dask worker) without its derived cubes: the worker makes its own.
+        return {**self.__dict__, "_derived": {}}
+
     def __post_init__(self):
         self.shutter_closed = np.asarray(self.shutter_closed, bool)
         self.gain = np.asarray(self.gain, float)

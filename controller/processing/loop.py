@@ -43,14 +43,14 @@ def thresholds() -> LoopThresholds:
     return load(config_path("loop", "thresholds.toml"), LoopThresholds)
 
 
-def search_settings(model_ctx, relevance: Relevance | None = None) -> SearchSettings:
+def search_settings(model_ctx, relevance: Relevance | None = None, scheduler: str | None = None) -> SearchSettings:
     """The loop's search: the relevance gates (default: the configured ones), and the open lines at each end
     of the open block left out of the fit, as many as the model's PSF reaches (its treatment of the shutter
-    edge is an approximation, not an effect)."""
+    edge is an approximation, not an effect); ``scheduler``: the Dask cluster that fits the candidates."""
     from sim.render import psf_halo_lines
 
     return SearchSettings(edge_lines=max(psf_halo_lines(model_ctx), 1),
-                          relevance=thresholds().relevance if relevance is None else relevance)
+                          relevance=thresholds().relevance if relevance is None else relevance, scheduler=scheduler)
 
 
 #: What the effects' intervals stand for (in loop.json and the report).
@@ -63,6 +63,8 @@ def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print loop.json on stdout")
     p.add_argument("--rerender", action="store_true", help="also consider sun_azimuth (three re-renders of the twin)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="a Dask scheduler whose workers fit the search's candidates (default: local threads)")
 
 
 def model_toml(effects: tuple[Finding, ...], record: Path) -> str:
@@ -191,7 +193,7 @@ def twin_setup(record: Path) -> TwinSetup:
     return TwinSetup(rec, inst, model_ctx, radiance, ctx, noise)
 
 
-def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> LoopResult:
+def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print, scheduler: str | None = None) -> LoopResult:
     from controller.processing import render, validate
     from sim.calibrate import calibrate
     from validation.attribution import ALL, attribute
@@ -230,7 +232,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print) -> Lo
     limits = thresholds()
     result = attribute(measured, synthetic, ctx, candidates=candidates, rerender=hook, seed=seed, valid=valid,
                        synthetic_noise=noise, bands=np.asarray(rec.bbl, bool),
-                       settings=search_settings(model_ctx, limits.relevance),
+                       settings=search_settings(model_ctx, limits.relevance, scheduler),
                        pixel_variance=v, pixel_covariance=v_shape,
                        negligible=lambda name, p: is_negligible(limits.negligible, name, p, inst.line_rate_hz),
                        bias_pixels=len(dark_regions(rec.shutter_closed)[0]) * inst.pixels_per_line, log=log)
@@ -288,7 +290,8 @@ def add_report_section(record: Path, loop: LoopResult) -> Path:
 def main(args) -> int:
     record = Path(args.record)
     try:
-        loop = run(record, rerender=args.rerender, seed=args.seed, log=lambda m: print(m, file=sys.stderr, flush=True))
+        loop = run(record, rerender=args.rerender, seed=args.seed, log=lambda m: print(m, file=sys.stderr, flush=True),
+                   scheduler=args.scheduler)
     except (RecordError, envi.EnviError, FileNotFoundError) as e:
         print(f"microscene loop: {e}", file=sys.stderr)
         return 1

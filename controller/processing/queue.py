@@ -11,7 +11,8 @@ the runs folder whose journal does not say it is finished or failed.
 The worker is one thread in the scheduler's process that runs each record in a child process
 (``microscene process RECORD``), so a crash or a leak of a record's processing does not take the scheduler with
 it; the render inside it distributes its lines over its own Dask ``LocalCluster`` as ``microscene render`` does,
-or, with ``--scheduler tcp://HOST:PORT`` (``microscene schedule --scheduler``), over that cluster's workers.
+or, with ``--scheduler tcp://HOST:PORT`` (``microscene schedule --scheduler``), over that cluster's workers, which
+then fit the loop's candidates too.
 An unsuccessful record is journalled ``skipped`` and only indexed in the catalog. :class:`CycleView` is what the
 operator sees (the scheduler's status, the TUI's hours panel): the record being processed, those waiting, and
 the catalog's latest hours.
@@ -48,7 +49,8 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of the twin and the loop (default: the record's)")
     p.add_argument("--workers", type=int, default=None, help="render worker processes (default: the CPU count)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                   help="the Dask scheduler the render's lines go to (default: a LocalCluster of --workers)")
+                   help="the Dask scheduler the render's lines and the loop's candidate fits go to "
+                        "(default: threads of this process)")
 
 
 def _now() -> str:
@@ -132,7 +134,7 @@ def step_functions(seed: int, workers: int | None, log, scheduler: str | None = 
             "site_model": lambda r: _carry(r, log),
             "calibrate": lambda r: calibrate.run(r),
             "validate": lambda r: validate.run(r, quick=None, seed=seed, log=log),
-            "loop": lambda r: loop.run(r, seed=seed, log=log),
+            "loop": lambda r: loop.run(r, seed=seed, log=log, scheduler=scheduler),
             "learn": lambda r: _learn(r, log)}
 
 

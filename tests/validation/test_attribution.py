@@ -408,6 +408,26 @@ def test_candidates_fitted_on_threads_find_what_one_thread_finds():
     assert two.chi2_dof_after == pytest.approx(one.chi2_dof_after, rel=1e-12)
 
 
+@pytest.mark.timeout(300)
+def test_candidates_fitted_on_a_dask_cluster_find_what_local_threads_find():
+    """``SearchSettings.scheduler``: a round's candidates are fitted by a Dask cluster's workers (other
+    processes): the same effects, values, intervals and candidate table as on the local threads, field for
+    field."""
+    import distributed
+
+    measured, synthetic, noise = collection(31, [("stray_light", {"counts": 6.0}),
+                                                 ("material_scale", {"material": "pine_top", "factor": 1.2})])
+    ctx, _, _ = scene()
+    here = attribute(measured, synthetic, ctx, synthetic_noise=noise, settings=SearchSettings(workers=2))
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1", timeout=60) as cluster:
+        there = attribute(measured, synthetic, ctx, synthetic_noise=noise,
+                          settings=SearchSettings(workers=2, scheduler=cluster.scheduler_address))
+    assert [e.to_json() for e in there.effects] == [e.to_json() for e in here.effects]
+    assert there.diagnostics["candidates"] == here.diagnostics["candidates"]
+    assert there.chi2_dof_after == here.chi2_dof_after and there.unexplained == here.unexplained
+
+
 def test_a_float32_collection_is_attributed_as_its_float64_copy():
     """The loop holds a full panorama's counts in float32 (integers, exact in it): the search finds what it
     finds on the same cubes in float64."""

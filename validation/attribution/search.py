@@ -4,8 +4,10 @@ the residual report."""
 from __future__ import annotations
 
 
+import contextlib
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +20,7 @@ from validation.jsonable import jsonable
 from validation.attribution.blobs import _blob_fill, _blobs
 from validation.attribution.diagnostics import _diagnostics, _noise_test, _rms, _unexplained
 from validation.attribution.fit import _Cand, _Fit, _Problem, _candidates, _fit, _joint, coregister
-from validation.attribution.select import _Selector, fit_lines
+from validation.attribution.select import FitPool, _Selector, fit_lines
 from validation.attribution.settings import ALL, AttributionResult, SearchSettings, _Z95
 
 
@@ -118,8 +120,9 @@ def attribute(measured_counts, synthetic_counts, ctx: Context, *, candidates=ALL
     cands = _candidates(candidates, inp.ctx, inp.valid, inp.coreg["line_shift_px"])
     diagnostics = {"coregistration": inp.coreg, "fit_bands": inp.fit_bands.tolist(),
                    "edge_lines": int(settings.edge_lines)}
-    found = _search(inp, prob, cands, settings, negligible, seed, "missing_object" in candidates, diagnostics,
-                    log or (lambda m: None))
+    with _pool(settings) as pool:
+        found = _search(inp, prob, cands, settings, negligible, seed, "missing_object" in candidates, diagnostics,
+                        log or (lambda m: None), pool)
     after = _after(inp, prob, found)
     beside = _with_nuisance(found.fit_prob, found.fits, cands, found.fit_mask)
     alts = beside[:len(found.fits)] if beside else [None] * len(found.fits)
@@ -229,7 +232,7 @@ class _Found:
 
 
 def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negligible, seed: int,
-            objects: bool, diagnostics: dict, log) -> _Found:
+            objects: bool, diagnostics: dict, log, pool: FitPool) -> _Found:
     """Forward selection and backward elimination of the global effects (on ``fit_lines`` for a large scan),
     then up to two rounds of localised misfits on every pixel, each masked and the selection redone from the
     effects already chosen."""
@@ -249,7 +252,7 @@ def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negli
                                     "of_px": int(inp.valid.sum())}
         log(f"attribution: the global effects fitted on {len(keep)} of {len(inp.valid)} lines "
             f"({diagnostics['fit_lines']['fitted_px']} of {diagnostics['fit_lines']['of_px']} usable pixels)")
-    selector = _Selector(fit_prob, cands, settings, negligible, log)
+    selector = _Selector(fit_prob, cands, settings, negligible, log, pool)
 
     def fit_mask():
         return used[keep] & fitted[:, None]
@@ -274,6 +277,19 @@ def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negli
         fits, rows = selector.run(fit_mask(), start=fits)
         table += rows
     return _Found(fits, blobs, used, table, fit_prob, fit_mask())
+
+
+@contextlib.contextmanager
+def _pool(settings: SearchSettings):
+    """The search's ``FitPool``: local threads, or the workers of ``settings.scheduler`` while the search runs."""
+    workers = settings.workers or os.cpu_count() or 1
+    if settings.scheduler is None:
+        yield FitPool(workers)
+        return
+    from dask.distributed import Client
+
+    with Client(settings.scheduler, timeout="30s") as client:
+        yield FitPool(workers, client)
 
 
 @dataclass(frozen=True)

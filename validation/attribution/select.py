@@ -73,6 +73,59 @@ def parallel_map(fn, items: list, workers: int) -> list:
         return list(pool.map(fn, items))
 
 
+def _one_blas_thread(fn, item, shared: dict):
+    with threadpool_limits(limits=1, user_api="blas"):  # the local threads' sums, so the same bits
+        return fn(item, **shared)
+
+
+class FitPool:
+    """Where a round's independent fits run: ``workers`` threads here, or a Dask cluster's workers (``client``).
+
+    On a cluster the round's shared inputs (the fit problem, the chain, its cubes) are scattered to every worker
+    once and each candidate is one task; each worker sums on one BLAS thread, as the local threads do, so the
+    fits are the same bits wherever they run."""
+
+    def __init__(self, workers: int, client=None):
+        self.workers, self.client = workers, client
+
+    def map(self, fn, items: list, **shared) -> list:
+        """``[fn(i, **shared) for i in items]``, in order; ``fn`` a module-level function (it travels by name)."""
+        if self.client is None or len(items) <= 1:
+            return parallel_map(lambda i: fn(i, **shared), items, self.workers)
+        [ref] = self.client.scatter([shared], broadcast=True, hash=False)
+        futures = self.client.map(_one_blas_thread, [fn] * len(items), items, [ref] * len(items), pure=False)
+        try:
+            return self.client.gather(futures)
+        finally:
+            self.client.cancel(futures + [ref])
+
+
+def _fit_scored(cand, *, prob: _Problem, chain, pres: dict, mask, r_neutral, ssr0: float, k_before: int) -> _Fit:
+    """One candidate fitted after the chain's effects before it (``pres``, by the chain part's repr) and scored."""
+    before = tuple(split_chain(chain, cand.name)[0])
+    fit = _fit(prob, chain, cand, mask, pre=pres[repr(before)], r_neutral=r_neutral)
+    _score(prob, chain, fit, ssr0, mask, k_before)
+    return fit
+
+
+def _score(prob: _Problem, chain, fit: _Fit, ssr0: float, mask, k_before: int) -> None:
+    bands = prob.m.shape[2]
+    n = int(mask.sum()) * bands
+    if fit.resid is not None:  # the fit's own residual: no need to evaluate the model again
+        ssr1, sd = fit.ssr, 0.0
+        w = np.zeros(prob.m.shape)
+        w[mask] = fit.resid.reshape(-1, bands)
+    else:
+        ssr1, sd, w = prob.ssr(chain + [fit.pair], mask)
+    k = len(fit.x)
+    fit.ssr, fit.extra = ssr1, 3.0 * sd
+    fit.delta_ssr = ssr0 - ssr1
+    fit.phi = max(1.0, ssr1 / max(n - k - k_before, 1))
+    tl, ts = _corr_area(w if fit.resid is not None else np.where(mask[:, :, None], w, 0.0))
+    fit.area = max(1.0, tl * ts)
+    fit.delta_bic = delta_bic(fit.delta_ssr - fit.extra, fit.phi, fit.area, k, n)
+
+
 def _folds(shape, mask, block: int) -> list[np.ndarray]:
     li = (np.arange(shape[0]) // block)[:, None]
     si = (np.arange(shape[1]) // block)[None, :]
@@ -81,13 +134,14 @@ def _folds(shape, mask, block: int) -> list[np.ndarray]:
 
 
 class _Selector:
-    def __init__(self, prob: _Problem, cands, settings: SearchSettings, negligible=None, log=None):
+    def __init__(self, prob: _Problem, cands, settings: SearchSettings, negligible=None, log=None, pool=None):
         self.log = log or (lambda m: None)
         self.prob, self.cands, self.stop_at_noise = prob, cands, settings.stop_at_noise
         self.negligible, self.relevance = negligible, settings.relevance
         self.bic_threshold, self.min_chi2_gain = settings.bic_threshold, settings.min_chi2_gain
         self.max_effects = settings.max_effects
         self.workers = settings.workers or os.cpu_count() or 1
+        self.pool = pool or FitPool(self.workers)
 
     def _pres(self, todo) -> dict[str, np.ndarray]:
         """The chain's effects before each candidate applied to the model's cube, once for each distinct part."""
@@ -114,24 +168,6 @@ class _Selector:
             return False
         own = mask & (w > 0)
         return enough(own, self.prob.ssr(self.chain, own)[0])
-
-    def _score(self, fit: _Fit, ssr0: float, mask, k_before: int) -> None:
-        prob = self.prob
-        bands = prob.m.shape[2]
-        n = int(mask.sum()) * bands
-        if fit.resid is not None:  # the fit's own residual: no need to evaluate the model again
-            ssr1, sd = fit.ssr, 0.0
-            w = np.zeros(prob.m.shape)
-            w[mask] = fit.resid.reshape(-1, bands)
-        else:
-            ssr1, sd, w = prob.ssr(self.chain + [fit.pair], mask)
-        k = len(fit.x)
-        fit.ssr, fit.extra = ssr1, 3.0 * sd
-        fit.delta_ssr = ssr0 - ssr1
-        fit.phi = max(1.0, ssr1 / max(n - k - k_before, 1))
-        tl, ts = _corr_area(w if fit.resid is not None else np.where(mask[:, :, None], w, 0.0))
-        fit.area = max(1.0, tl * ts)
-        fit.delta_bic = delta_bic(fit.delta_ssr - fit.extra, fit.phi, fit.area, k, n)
 
     def _cv(self, fit: _Fit, mask) -> float:
         """Held-out gain: fit on one half of a checkerboard of blocks, score on the other, both ways."""
@@ -169,13 +205,8 @@ class _Selector:
 
             pres = self._pres(todo)
 
-            def fit_one(cand):
-                before = tuple(split_chain(self.chain, cand.name)[0])
-                fit = _fit(prob, self.chain, cand, mask, pre=pres[repr(before)], r_neutral=r_neutral)
-                self._score(fit, ssr0, mask, k_before)
-                return fit
-
-            scored = parallel_map(fit_one, todo, self.workers)
+            scored = self.pool.map(_fit_scored, todo, prob=prob, chain=self.chain, pres=pres, mask=mask,
+                                   r_neutral=r_neutral, ssr0=ssr0, k_before=k_before)
             pres.clear()  # the cubes go before the winner's refits
             scored.sort(key=lambda f: -f.delta_bic)
             winner = None

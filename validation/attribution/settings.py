@@ -37,6 +37,9 @@ class SearchSettings:
     stop_at_noise: bool = True    #: stop once chi2/dof is within 3 sigma of 1 (off: every candidate is tried)
     edge_lines: int = 0           #: open lines at each end of the open block left out of the fit
     workers: int = 0              #: threads fitting a round's candidates side by side (0: the CPU count)
+    #: A Dask scheduler's address (``tcp://HOST:PORT``) whose workers fit a round's candidates instead of
+    #: local threads; None: here.
+    scheduler: str | None = None
     relevance: Relevance = field(default_factory=Relevance)
 
 
