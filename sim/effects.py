@@ -39,6 +39,7 @@ from functools import lru_cache
 import numpy as np
 from scipy import special
 from scipy.interpolate import CubicSpline
+from numba import njit
 from scipy.ndimage import correlate1d
 
 from sim.dark_lines import dark_regions
@@ -294,29 +295,74 @@ def _psf(x, p, ctx, sl):
 
 
 def _defocus(x, p, ctx, sl):
+    """Each sample blurred by its own discrete Gaussian (variance ``t(s)``): along the lines at its own width,
+    then along the line with each output sample's width, as a lens's blur circle grows over the field.
+
+    The width was once blended between 6 levels of variance (0, s0^2 / 5, ...): right in variance, not in
+    shape (half a delta and half a 0.7 px Gaussian near the onset), and the fit took the onset 0.02-0.08
+    early to match a world blurred by true Gaussians (0.58 on the quick view, 0.525 on the full one, 0.6
+    injected)."""
     s0, onset = p["sigma_px"], p["onset"]
     samples = x.shape[1]
     if s0 <= 0:
         return x
     frac = np.arange(samples) / max(samples - 1, 1)
     t = (s0 * np.clip((frac - onset) / (1.0 - onset), 0.0, None)) ** 2  # variance per sample
-    # Only the blurred columns and a margin wider than the widest kernel are worked on.
-    first = int(np.flatnonzero(t > 0)[0]) if (t > 0).any() else samples
-    c0 = max(0, first - int(np.ceil(4.0 * s0)) - 2)
-    out = x.copy()
-    sub, tsub = x[:, c0:], t[c0:]
-    levels = np.linspace(0.0, s0 * s0, 6)
-    k = np.clip(np.searchsorted(levels, tsub, side="right") - 1, 0, len(levels) - 2)
-    w = ((tsub - levels[k]) / (levels[k + 1] - levels[k]))[None, :, None]
-    lo = sub
-    for i in range(len(levels) - 1):
-        # Blurs compose (variances add), so each level is one more small step from the last.
-        hi = blur(lo, np.sqrt(levels[i + 1] - levels[i]))
-        cols = (k == i) & (tsub > 0)
-        if cols.any():
-            out[:, c0:][:, cols] = (1 - w[:, cols]) * lo[:, cols] + w[:, cols] * hi[:, cols]
-        lo = hi
+    if not (t > 0).any():
+        return x
+    # Only the blurred columns and a margin as wide as the widest kernel are worked on.
+    half = int(np.ceil(4.0 * s0)) + 1
+    first = int(np.flatnonzero(t > 0)[0])
+    c0 = max(0, first - half)
+    n = np.arange(-half, half + 1)[:, None]
+    taps = special.ive(np.abs(n), t[None, c0:])          # Lindeberg's kernel per column (t = 0: a delta)
+    taps = np.ascontiguousarray(taps / taps.sum(axis=0, keepdims=True))
+    sub = np.ascontiguousarray(x[:, c0:], np.float64)
+    along = np.zeros_like(sub)
+    _gather_lines(sub, taps, half, along)
+    out = np.array(x, np.float64)
+    block = np.zeros_like(sub)
+    _gather_samples(along, taps, half, block)
+    out[:, c0:] = block
     return out
+
+
+@njit(cache=True, nogil=True)
+def _reflect_index(i, n):
+    """scipy.ndimage's ``mode="reflect"`` (d c b a | a b c d) for one index, a kernel narrower than ``n``."""
+    if i < 0:
+        return -i - 1
+    if i >= n:
+        return 2 * n - i - 1
+    return i
+
+
+@njit(cache=True, nogil=True)
+def _gather_lines(x, taps, half, out):
+    """``out[l, c] += sum_j taps[j, c] x[l + j - half, c]`` (lines reflected at the edges)."""
+    lines, cols, bands = x.shape
+    for li in range(lines):
+        for j in range(2 * half + 1):
+            src = _reflect_index(li + j - half, lines)
+            for c in range(cols):
+                w = taps[j, c]
+                if w != 0.0:
+                    for b in range(bands):
+                        out[li, c, b] += w * x[src, c, b]
+
+
+@njit(cache=True, nogil=True)
+def _gather_samples(x, taps, half, out):
+    """``out[l, c] += sum_j taps[j, c] x[l, c + j - half]``: each output sample with its own kernel."""
+    lines, cols, bands = x.shape
+    for li in range(lines):
+        for c in range(cols):
+            for j in range(2 * half + 1):
+                w = taps[j, c]
+                if w != 0.0:
+                    src = _reflect_index(c + j - half, cols)
+                    for b in range(bands):
+                        out[li, c, b] += w * x[li, src, b]
 
 
 @lru_cache(maxsize=32)

@@ -110,8 +110,44 @@ def test_psf_and_defocus_leave_the_dark_lines_and_defocus_the_far_field_alone():
     assert psf[~ctx.shutter_closed].std() < cube[~ctx.shutter_closed].std()
     dfc = apply("defocus", {"sigma_px": 1.5, "onset": 0.5}, cube, ctx)
     assert np.allclose(dfc[:, :10], cube[:, :10])  # far field (first samples) sharp
-    # the last sample has the full sigma (composed in steps, each kernel truncated)
-    assert np.abs(dfc[:, -1] - psf[:, -1]).max() < 1e-3 * np.abs(psf[:, -1] - cube[:, -1]).max()
+    assert np.array_equal(dfc[ctx.shutter_closed], cube[ctx.shutter_closed])
+    assert dfc[~ctx.shutter_closed][:, -5:].std() < cube[~ctx.shutter_closed][:, -5:].std()
+
+
+def _defocus_by_columns(signal, sigma_px, onset):
+    """The defocus as its docstring states it, one column at a time with scipy.ndimage: each sample blurred along
+    the lines by the discrete Gaussian of its own variance, then each output sample gathered along the line by
+    its own."""
+    lines, samples, _ = signal.shape
+    frac = np.arange(samples) / (samples - 1)
+    t = (sigma_px * np.clip((frac - onset) / (1 - onset), 0, None)) ** 2
+    along = np.stack([ndimage.correlate1d(signal[:, s], heat_kernel(np.sqrt(t[s])), axis=0, mode="reflect")
+                      if t[s] > 0 else signal[:, s] for s in range(samples)], axis=1)
+    out = np.empty_like(signal)
+    for s in range(samples):
+        if t[s] == 0:
+            out[:, s] = along[:, s]
+            continue
+        k = heat_kernel(np.sqrt(t[s]))
+        h = len(k) // 2
+        cols = np.arange(s - h, s + h + 1)
+        cols = np.where(cols < 0, -cols - 1, np.where(cols >= samples, 2 * samples - cols - 1, cols))
+        out[:, s] = np.einsum("j,ljb->lb", k, along[:, cols])
+    return out
+
+
+@pytest.mark.parametrize("sigma_px, onset", [(1.5, 0.6), (3.0, 0.2), (0.4, 0.0)])
+def test_defocus_blurs_each_sample_by_its_own_gaussian(sigma_px, onset):
+    """Against the per-column definition made with scipy: each sample's own kernel, not a blend of a few."""
+    ctx = context()
+    cube = counts(ctx)
+    got = apply("defocus", {"sigma_px": sigma_px, "onset": onset}, cube, ctx)
+    sl = ~ctx.shutter_closed
+    bias = 100.0  # the context's bias in every band
+    want = _defocus_by_columns(cube[sl] - bias, sigma_px, onset) + bias
+    # The kernels differ in their far tails only: the definition cuts each at its own 4 sigma + 1, the operator
+    # all at the widest one's (a few 1e-6 of the weight at the smallest widths).
+    np.testing.assert_allclose(got[sl], want, rtol=0, atol=1e-5 * np.abs(want).max())
 
 
 def cubic_spectrum(wl):
