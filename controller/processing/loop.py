@@ -252,12 +252,16 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print, sched
     bbl = rec.bbl
     err_before = radiance_error(meas_rad, before_rad, open_, bbl, valid)
     err_after = radiance_error(meas_rad, after_rad, open_, bbl, valid)
+    sky = sky_residual(meas_rad, before_rad, ctx.material, unsat, open_, bbl)
+    del before_rad
     metrics_before = json.loads((record / "validation" / "metrics.json").read_text())
     log("loop: re-running the validation metrics on the twin with the fitted effects")
     quick = rec.cube.shape[1] * rec.lines < 400_000
     metrics_after, _ = validate_pair(as_image(meas_rad[open_]), as_image(after_rad[open_]),
                                      np.asarray(inst.band_center_nm), bbl, as_image(ctx.material[open_]),
                                      dict(enumerate(ctx.material_names)), quick=quick, seed=seed)
+    del meas_rad, after_rad
+    validate.free_cycles()
     effects = write_objects(out, tuple(result.effects), result.objects, **wl)
     diagnostics = dict(result.diagnostics)
     diagnostics["negligible_effects"] = [{k: c[k] for k in ("round", "candidate", "params", "delta_bic")}
@@ -268,7 +272,7 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print, sched
                       chi2_dof_before=result.chi2_dof_before, chi2_dof_after=result.chi2_dof_after,
                       saturated_px=int((~unsat).sum()), metrics_before=metrics_before, metrics_after=metrics_after,
                       diagnostics={**diagnostics, "sampling": sampling,
-                                   "sky": sky_residual(meas_rad, before_rad, ctx.material, unsat, open_, bbl)},
+                                   "sky": sky},
                       wall_s=time.perf_counter() - t0)
     envi.write_text_atomic(out / "model.toml", model_toml(loop.effects, record))
     envi.write_text_atomic(out / "loop.json", json.dumps(loop.to_json(), indent=1, default=float, allow_nan=False)
