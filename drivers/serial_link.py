@@ -36,6 +36,13 @@ class SerialLink:
         raise NotConnected(self.device, f"cannot open {self.url}: {last}")
 
     async def close(self) -> None:
+        """Close the line once the exchange in flight, if any, has ended: a port closed under a reading thread
+        leaves that thread reading a closed file (pyserial then fails with a TypeError, not a SerialException),
+        and its reply half-read."""
+        async with self.lock:
+            await self._close_port()
+
+    async def _close_port(self) -> None:
         if self.port is not None:
             port, self.port = self.port, None
             await asyncio.to_thread(port.close)
@@ -59,7 +66,7 @@ class SerialLink:
             try:
                 return await self._finish(fn)
             except (serial.SerialException, OSError) as e:
-                await self.close()
+                await self._close_port()
                 try:
                     await self.open()
                 except NotConnected:

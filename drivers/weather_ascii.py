@@ -389,7 +389,8 @@ class AsciiWeatherStation(WeatherStation):
         await self.link.open()
 
     async def close(self) -> None:
-        await self.link.close()
+        async with self.lock:  # after the reading in flight: its next query would reopen the line
+            await self.link.close()
 
     async def query(self, query: str, timeout: float | None = None) -> Message:
         """Send *query* (``R1``, ``XU`` ...) and return its reply; an unanswered query is sent again
