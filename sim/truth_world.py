@@ -14,11 +14,12 @@ the model's:
   that fine panorama over the pixel's IFOV centred on the turntable's TRUE
   angle at that instant (piecewise-constant cells: exact for the fine grid),
   so a line is imaged where the table really was, not where the log says;
-- the sun follows each exposure's time: the panorama is rendered at the
-  spec's ``time_utc`` and again ``sun_step_s`` later with the same rays (so
-  their difference is the sun's motion, not sampling noise); a line exposed
-  ``t_s`` seconds after ``time_utc`` adds ``t_s / sun_step_s`` of that
-  change. A frozen sun made every clean record
+- the sun follows each exposure's time: each part of the panorama is
+  rendered for the time the table reaches it on the scan's schedule (from
+  ``time_utc`` at the sweep's first angle), and again ``sun_step_s`` later
+  with the same rays (so their difference is the sun's motion, not sampling
+  noise); a line exposed some seconds off its schedule adds that share of
+  the change over ``sun_step_s``. A frozen sun made every clean record
   darker than its twin, whose lines are lit at their own times: the scan
   starts 5-20 s after the world's time, the sun then ~0.03-0.06 deg higher,
   0.02 counts a second on the quick view's open lines (0.36 counts at 16 s,
@@ -106,8 +107,10 @@ class TruthSpec:
     scene: object                       #: sim.scene.config.SceneConfig
     profile: TruthProfile
     atmosphere: atmos.Atmosphere
-    time_utc: np.datetime64             #: when the scan happens (the sun barely moves over one scan)
-    angle_range_deg: tuple[float, float]  #: turntable angles the panorama must cover
+    #: When the table passes the first angle of ``angle_range_deg``; it reaches each later angle at the
+    #: instrument's rate (``exposure_offset_s``), and each part of the panorama is lit by the sun of that time.
+    time_utc: np.datetime64
+    angle_range_deg: tuple[float, float]  #: turntable angles the panorama must cover, in the order they are swept
     seed: int = 0
     #: The world's own sampling, as near the scene's exact light as a pixel budget allows: 8 x 8 cell centres a
     #: pixel, 16 background rays each (1024 a pixel). At 4 x 4 clean records held chi2/dof 1.15 against their
@@ -119,12 +122,14 @@ class TruthSpec:
     #: took 73 s against 77 s with 4 (one run each: the pre-render is a small part of it).
     subsamples: int = 8
     sky_rays: int = 16
-    #: The sun's motion (``TruthWorld.sun_rate``): the panorama rendered again ``sun_step_s`` after
-    #: ``time_utc``, the same draws at the same sampling (one ray a pixel at both times, 1 and 2 x 2 a pixel,
-    #: left 2.4 and 1.3 counts RMS of sampling error in a line 15 s on: its shadow edges flip whole pixels).
-    #: None: the scan's own length, with half a minute for the collection's preparation (exposures fall
-    #: inside the step, not beyond it).
-    sun_step_s: float | None = None
+    #: The sun's motion (``TruthWorld.sun_rate``): the panorama rendered again ``sun_step_s`` later, the same
+    #: draws at the same sampling (one ray a pixel at both times, 1 and 2 x 2 a pixel, left 2.4 and 1.3 counts
+    #: RMS of sampling error in a line 15 s on: its shadow edges flip whole pixels). It carries an exposure
+    #: from its part of the panorama's time to its own: the seconds by which the collection's start missed
+    #: ``time_utc``. Half a minute: a collection's preparation. (Over a whole scan's 115 s, the full view's
+    #: tree shadows on the grass moved 5 pixels: a change linear in radiance drew each edge twice, half
+    #: strength, and left 3 x the noise at every shadow edge.)
+    sun_step_s: float = 30.0
 
     def __post_init__(self):
         unsupported = [e.name for e in self.profile.effects if e.name not in SUPPORTED]
@@ -132,10 +137,12 @@ class TruthSpec:
             raise ValueError(f"effects: the truth world does not inject {unsupported[0]!r} "
                              f"(it needs a lobe image); it injects {', '.join(SUPPORTED)}")
 
-    @property
-    def sun_step(self) -> float:
-        inst = self.instrument
-        return float(self.sun_step_s if self.sun_step_s is not None else inst.total_lines / inst.line_rate_hz + 30.0)
+    def exposure_offset_s(self, angle_deg) -> np.ndarray:
+        """Seconds after ``time_utc`` that the table, passing the first angle of ``angle_range_deg`` then and
+        turning at the instrument's rate (one IFOV a line), reaches ``angle_deg``: when it is exposed."""
+        start, end = self.angle_range_deg
+        rate = self.instrument.angular_velocity_deg_s * (1.0 if end >= start else -1.0)
+        return (np.asarray(angle_deg, float) - start) / rate
 
     def params(self, name: str) -> dict | None:
         """The merged parameters of effect ``name`` (several entries of one effect add up), or None."""
@@ -200,7 +207,7 @@ class TruthWorld:
         self.span_deg = a1 + margin - self.a0
         if panorama is None:
             self.panorama = self._prerender(0.0, log)                  # (n_fine, samples, bands) radiance
-            step = spec.sun_step
+            step = spec.sun_step_s
             self.sun_rate = (self._prerender(step, log) - self.panorama) / np.float32(step)
         else:
             self.a0, self.panorama, self.sun_rate = panorama
@@ -229,7 +236,8 @@ class TruthWorld:
 
     # -- the panorama -----------------------------------------------------------------------------------------
     def _prerender(self, after_s: float, log) -> np.ndarray:
-        """The fine panorama lit by the sun ``after_s`` seconds after the spec's time (the same draws at any)."""
+        """The fine panorama, each fine line lit by the sun ``after_s`` seconds after its exposure time on the
+        spec's schedule (``exposure_offset_s``); the same draws at any ``after_s``."""
         spec, inst, f, fine = self.spec, self.spec.instrument, self.spec.subsamples, self.fine
         n_fine = int(np.ceil(self.span_deg / fine))
         shift = spec.params("band_shift")
@@ -253,8 +261,8 @@ class TruthWorld:
         world = TruthWorldScene(spec.scene, include_truth_only=spec.params("missing_object") is not None,
                                 material_scale=scales)
         ctx = RenderContext(instrument=fine_inst, site=site, mount=spec.mount, poses=poses,
-                            times_utc=np.full(n_fine, np.datetime64(spec.time_utc, "us")
-                                              + np.timedelta64(int(round(after_s * 1e6)), "us")),
+                            times_utc=np.datetime64(spec.time_utc, "us")
+                            + np.rint((spec.exposure_offset_s(angles) + after_s) * 1e6).astype("timedelta64[us]"),
                             shutter_closed=np.zeros(n_fine, bool), atmosphere=spec.atmosphere, world=world,
                             seed=spec.seed + 7919,
                             effects=SensorEffects(psf=False, noise=False, oversampling=1, jitter=False),
@@ -279,7 +287,7 @@ class TruthWorld:
 
     def _integrate(self, centre_deg: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """Radiance ``(k, samples, bands)`` of pixels centred on these angles, ``t_s`` seconds after the spec's
-        time: the fine cells their IFOV covers."""
+        time: the fine cells their IFOV covers, carried by the sun's rate from their schedule's time to ``t_s``."""
         f = self.spec.subsamples
         x0 = (np.asarray(centre_deg, float) - self.a0) / self.fine - f / 2.0  # pixel's start, fine-cell units
         j = np.floor(x0).astype(int)[:, None] + np.arange(f + 2)[None, :]
@@ -287,8 +295,8 @@ class TruthWorld:
         # Beyond the pre-rendered range (a table overshooting its sweep) the edge cells stand in.
         j = np.clip(j, 0, self.panorama.shape[0] - 1)
         out = np.einsum("kj,kjsb->ksb", overlap, self.panorama[j], optimize=True)
-        if t_s:
-            out += float(t_s) * np.einsum("kj,kjsb->ksb", overlap, self.sun_rate[j], optimize=True)
+        late_s = float(t_s) - self.spec.exposure_offset_s(centre_deg)
+        out += np.einsum("k,kj,kjsb->ksb", late_s, overlap, self.sun_rate[j], optimize=True)
         return out
 
     # -- one exposure ------------------------------------------------------------------------------------------

@@ -189,6 +189,22 @@ def test_the_sun_follows_the_exposure_time(setup):
     np.testing.assert_array_equal(world.line(3, A0 + 1.0, True), world.line(3, A0 + 1.0, True, t_s=0.0))
 
 
+def test_each_part_of_the_panorama_is_lit_when_the_table_reaches_it(setup):
+    """The table passes the sweep's first angle at the world's time and one IFOV a line after it, so each fine
+    line is lit by the sun of its own exposure: a line exposed on that schedule takes nothing of the sun's rate
+    (lit at one time, the full view's tree shadows, 5 pixels on over a scan, were drawn twice at half strength)."""
+    spec, world = setup
+    inst = spec.instrument
+    start = spec.angle_range_deg[0]
+    np.testing.assert_allclose(spec.exposure_offset_s(start + np.arange(4) * inst.ifov_deg),
+                               np.arange(4) / inst.line_rate_hz)
+    x = start + 2.0
+    on_time = world.radiance_line(x, t_s=float(spec.exposure_offset_s(x)))
+    still = TruthWorld(spec, panorama=(world.a0, world.panorama, np.zeros_like(world.sun_rate)))
+    np.testing.assert_allclose(on_time, still.radiance_line(x, t_s=123.0), rtol=1e-6, atol=1e-6)
+    assert not np.allclose(world.radiance_line(x, t_s=20.0), on_time, rtol=1e-4)
+
+
 def test_the_emulator_images_each_line_at_its_world_time(setup):
     """The spectrometer emulator's truth source hands the world each exposure's time on the emulated clock
     (the shared state's offset, the controller's), in seconds after the world's own time."""
