@@ -118,8 +118,9 @@ def validate_pair(measured, synthetic, wavelength_nm, bbl, material, material_na
 
 
 def _pair(measured, synthetic, wavelength_nm, bbl, material, material_names, quick, seed) -> _Pair:
-    meas = np.asarray(measured, dtype=np.float64)
-    syn = np.asarray(synthetic, dtype=np.float64)
+    # float32 cubes are held so (0.7 GB less for the full panorama's two); the metrics read float64 copies of
+    # the good bands (mg, sg) and of the texture's band.
+    meas, syn = (c if c.dtype == np.float32 else c.astype(np.float64) for c in map(np.asarray, (measured, synthetic)))
     if meas.shape != syn.shape or meas.ndim != 3:
         raise ValueError("measured and synthetic must be cubes (rows, cols, bands) of one shape")
     R, C, B = meas.shape
@@ -134,8 +135,8 @@ def _pair(measured, synthetic, wavelength_nm, bbl, material, material_names, qui
     good = np.flatnonzero(good_mask)
     if good.size == 0:
         raise ValueError("no good bands")
-    return _Pair(meas=meas, syn=syn, mg=np.ascontiguousarray(meas[..., good]),
-                 sg=np.ascontiguousarray(syn[..., good]), wl=wl, good=good, good_mask=good_mask, mat=mat,
+    return _Pair(meas=meas, syn=syn, mg=np.ascontiguousarray(meas[..., good], dtype=np.float64),
+                 sg=np.ascontiguousarray(syn[..., good], dtype=np.float64), wl=wl, good=good, good_mask=good_mask, mat=mat,
                  names=names, cfg=settings_for(quick), rng=np.random.default_rng(seed),
                  step=_report.display_stride((R, C)), shape=(R, C, B))
 
@@ -237,16 +238,17 @@ def _classification(pair: _Pair, classes, train, truth, figures: dict) -> dict:
 
 def _texture(pair: _Pair, classes, masks: dict, figures: dict) -> tuple[dict, dict]:
     """GLCM texture (§4.4) of one green band; returns the feature planes and the metrics."""
-    meas, syn, cfg = pair.meas, pair.syn, pair.cfg
+    cfg = pair.cfg
     gb = _nearest(pair.wl, pair.good, 555.0)
+    meas, syn = (np.asarray(c[..., gb], np.float64) for c in (pair.meas, pair.syn))  # (rows, cols) each
     # One grey scale for both images, so equal textures quantise to equal levels.
-    both = np.concatenate([meas[..., gb][np.isfinite(meas[..., gb])], syn[..., gb][np.isfinite(syn[..., gb])]])
+    both = np.concatenate([meas[np.isfinite(meas)], syn[np.isfinite(syn)]])
     vmin, vmax = (np.percentile(both, [0.5, 99.5]) if both.size else (0.0, 1.0))
     W, LV = cfg["glcm_window"], cfg["glcm_levels"]
     tex: dict = {"measured": {}, "synthetic": {}}
     for who, cube in (("measured", meas), ("synthetic", syn)):
         for sk, (dx, dy) in _SHIFTS.items():
-            tex[who][sk] = _glcm.texture(cube[..., gb], window=W, dx=dx, dy=dy, levels=LV,
+            tex[who][sk] = _glcm.texture(cube, window=W, dx=dx, dy=dy, levels=LV,
                                          vmin=vmin, vmax=vmax, features=_FEATURES)
     keys = [f"{f}_{sk}" for sk in _SHIFTS for f in _FEATURES]
     roi_means = {"keys": keys, "rois": [_texture_means(pair, tex, i, masks[i]) for i in classes]}

@@ -13,10 +13,11 @@ from sim.effects import Context
 from validation.attribution.fit import _Problem
 
 
-def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, phi: float,
+def _blobs(prob: _Problem, model: np.ndarray, w: np.ndarray, ctx: Context, valid: np.ndarray, phi: float,
            bic_threshold: float, pfa: float = 0.01, min_contrast: float = 0.0, min_area_px: float = 0.0,
            min_sigma: float = 0.0) -> list[dict]:
     """Compact groups of pixels whose whitened residual vectors stand out of the noise (open lines only).
+    ``w``: the whitened residual of ``model`` (``prob.white_residual``; its open lines are overwritten).
 
     Each group is explained either as an object *occluding* the scene (one
     counts spectrum replacing the model's) or as light *added* to it (one
@@ -24,26 +25,21 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
     that fit better with the object than without (three reassignments).
     """
     m = prob.m
-    w = prob.white(m - model)
     sl = ctx.open_lines
     bands = w.shape[2]
-    wo = np.where(valid[sl][:, :, None], w[sl], 0.0)
-    local = ndimage.uniform_filter(wo, size=(3, 3, 1), mode="constant") * 3.0  # unit variance per component
-    q = (local ** 2).sum(axis=2) / phi
     n_pix = int(valid[sl].sum())
     if n_pix == 0:
         return []
+    q = _local_chi2(w[sl], valid[sl], phi)
     hi = q > stats.chi2.isf(pfa / n_pix, bands)
     lo = q > stats.chi2.isf(0.05, bands)
     labels, _ = ndimage.label(lo, structure=np.ones((3, 3)))
     keep = np.unique(labels[hi & (labels > 0)])
     n_all = int(valid.sum()) * bands
     per_pixel = math.log(n_all)  # one coverage parameter per pixel
-    signal = model - prob.noise if prob.exact else model
-    typical = float(np.median(np.abs(signal[sl] - prob.bias[sl])))
+    typical = _typical_signal(prob, model, sl)
     # Without the synthetic's noise, covering a pixel drops part of that noise: its expected whitened share.
     dropped = 0.0 if prob.exact else float(np.trace(prob.wt.T @ prob.cov_synth @ prob.wt))
-    resid = m - model
     closed = ctx.shutter_closed
     boxes = ndimage.find_objects(labels)
     out = []
@@ -58,13 +54,14 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
             continue
         region_w = ndimage.binary_dilation(comp_w, iterations=2) & valid[win] & ~closed[win[0], None]
         where = (win, region_w)
-        r = resid[win][region_w]
-        noise_r = model[win][region_w] - signal[win][region_w]
+        signal = _signal(prob, model, win)
+        r = (m[win] - model[win])[region_w]
+        noise_r = model[win][region_w] - signal[region_w]
         wr = prob.white(r, where)
         best = None
         for kind in ("occluding", "added", "shaded"):
             fit = _blob_cover(kind, prob, comp_w[region_w], where, wr, r, m[win][region_w] - noise_r,
-                              signal[win][region_w], prob.bias[win][region_w], per_pixel, dropped)
+                              signal[region_w], prob.bias[win][region_w], per_pixel, dropped)
             if fit is not None and (best is None or fit[0] > best[0]):
                 best = fit
         if best is None:
@@ -76,7 +73,7 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
             continue
         sigma = math.sqrt(max(delta_ssr, 0.0) / phi / (float(cover.sum()) * bands))
         # Practical relevance: an object differs from the scene it stands in by a visible fraction of it.
-        above = np.abs(signal[win][region_w] - prob.bias[win][region_w])[cover > 0]
+        above = np.abs(signal[region_w] - prob.bias[win][region_w])[cover > 0]
         # Against the scene's typical signal where the local one is faint (shadows, far forest): there a
         # few counts of sampling difference would otherwise look like a contrasting object.
         contrast = float(np.abs(d[cover > 0]).mean() / max(above.mean(), typical, 1e-9))
@@ -95,6 +92,32 @@ def _blobs(prob: _Problem, model: np.ndarray, ctx: Context, valid: np.ndarray, p
                     "area_px": float(wt.sum()),
                     "lines": [int(ls.min()), int(ls.max())], "samples": [int(ss.min()), int(ss.max())]})
     return out
+
+
+def _local_chi2(w_open: np.ndarray, valid_open: np.ndarray, phi: float) -> np.ndarray:
+    """Each open pixel's chi2 of its 3 x 3 neighbourhood's mean whitened residual (unused pixels as 0), over
+    ``phi``. ``w_open`` is overwritten."""
+    w_open[~valid_open] = 0.0
+    local = ndimage.uniform_filter(w_open, size=(3, 3, 1), mode="constant")
+    local *= 3.0  # unit variance per component
+    np.square(local, out=local)
+    return local.sum(axis=2, dtype=float) / phi
+
+
+def _signal(prob: _Problem, model: np.ndarray, window) -> np.ndarray:
+    """The model's counts without the synthetic's noise, on a window of the scan."""
+    return model[window] - prob.noise[window] if prob.exact else model[window]
+
+
+def _typical_signal(prob: _Problem, model: np.ndarray, lines: slice, block_lines: int = 64) -> float:
+    """The median over the open lines of the model's signal above the bias [counts], built a block of lines at
+    a time into one float64 array (not four of the scan's size)."""
+    n = lines.stop - lines.start
+    a = np.empty((n,) + model.shape[1:])
+    for lo in range(0, n, block_lines):
+        win = slice(lines.start + lo, min(lines.start + lo + block_lines, lines.stop))
+        np.abs(_signal(prob, model, win) - prob.bias[win], out=a[lo:lo + block_lines])
+    return float(np.median(a, overwrite_input=True))
 
 
 def _blob_cover(kind, prob: _Problem, start, region, wr, r, clean, signal, bias, per_pixel: float, dropped: float):

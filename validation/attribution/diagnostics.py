@@ -53,7 +53,7 @@ def _diagnostics(resid: np.ndarray, w: np.ndarray, prob: _Problem, ctx: Context,
 
 def _diagnostics_of(resid, w, prob, ctx, valid) -> dict:
     closed = ctx.shutter_closed
-    var = np.diag(prob.cov_resid)
+    var = np.diag(prob.cov_resid).astype(resid.dtype)  # float32 residuals stay float32 (0.3 GB a cube at full size)
     e = np.where(valid[:, :, None], w * w, np.nan)  # whitened squares, mean 1 under noise
     ev = np.where(valid[:, :, None], resid * resid / var, np.nan)  # per-band, band-normalised
     open_ = ~closed

@@ -145,8 +145,10 @@ class _Problem:
         self.level = self.wts = None
         self.m = measured
         self.exact = synthetic_noise is not None
-        self.noise = np.asarray(synthetic_noise, float) if self.exact else None
-        self.base = synthetic - self.noise if self.exact else synthetic
+        # The noise as it was drawn (float32 at the full panorama: 0.3 GB less than float64, and exact); the
+        # cube the effects act on in float64.
+        self.noise = _floating(synthetic_noise) if self.exact else None
+        self.base = np.subtract(synthetic, self.noise, dtype=float) if self.exact else synthetic
         closed = ctx.shutter_closed
         resid = measured - synthetic
         regions = distinct_dark_regions(closed)
@@ -176,7 +178,8 @@ class _Problem:
     def white(self, cube, where=None) -> np.ndarray:
         """Whitened residuals: the dark-line band covariance, and per pixel the model's sampling variance.
         ``where``: the (lines, samples) mask that selected ``cube``'s rows, for a masked ``(n, bands)`` array, or
-        ``(window, mask)``: a window of the scan (a pair of slices) and the mask within it."""
+        ``(window, mask)``: a window of the scan (a pair of slices) and the mask within it, or a slice of lines
+        for those lines' cube."""
         if self.wts is None:
             return cube @ self.wt
         if where is None:
@@ -185,6 +188,20 @@ class _Problem:
             level = self.level[where[0]][where[1]]
         else:
             level = self.level[where]
+        return self._white_levels(cube, level)
+
+    def white_residual(self, model: np.ndarray, bands=None, block_lines: int = 64) -> np.ndarray:
+        """The whitened residual ``measured - model`` [float32], a block of lines at a time: at the full panorama
+        each float64 cube of the whole scan is 0.6 GB, and this needs none. ``bands``: the bands of ``model``
+        that the measured cube holds (default all)."""
+        out = np.empty(self.m.shape, np.float32)
+        for lo in range(0, len(model), block_lines):
+            lines = slice(lo, lo + block_lines)
+            mod = model[lines] if bands is None else model[lines][:, :, bands]
+            out[lines] = self.white(self.m[lines] - mod, lines)
+        return out
+
+    def _white_levels(self, cube, level) -> np.ndarray:
         w = np.empty(cube.shape)
         for k, wt in enumerate(self.wts):
             rows = level == k
@@ -204,6 +221,13 @@ class _Problem:
         w = self.white(self.m - self.model(chain))
         c, sd = self.correction(chain, mask)
         return float((w[mask] ** 2).sum() + c), sd, w
+
+
+def _floating(a) -> np.ndarray:
+    """``a`` as float32 if it is float32 (a full panorama's cubes are held so; every fit works in float64 on
+    copies), else as float64."""
+    a = np.asarray(a)
+    return a if a.dtype == np.float32 else a.astype(np.float64, copy=False)
 
 
 def _whitening_levels(cov: np.ndarray, shape: np.ndarray, v: np.ndarray, levels: int = 24):

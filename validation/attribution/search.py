@@ -19,7 +19,7 @@ from validation.findings import Finding
 from validation.jsonable import jsonable
 from validation.attribution.blobs import _blob_fill, _blobs
 from validation.attribution.diagnostics import _diagnostics, _noise_test, _rms, _unexplained
-from validation.attribution.fit import _Cand, _Fit, _Problem, _candidates, _fit, _joint, coregister
+from validation.attribution.fit import _Cand, _Fit, _Problem, _candidates, _fit, _floating, _joint, coregister
 from validation.attribution.select import FitPool, _Selector, fit_lines
 from validation.attribution.settings import ALL, AttributionResult, SearchSettings, _Z95
 
@@ -171,13 +171,6 @@ class _Inputs:
         return dataclasses.replace(self, ctx_full=full, ctx=full.select_bands(self.fit_bands))
 
 
-def _floating(a) -> np.ndarray:
-    """``a`` as float32 if it is float32 (a full panorama's cubes are held so; every fit works in float64 on
-    copies), else as float64."""
-    a = np.asarray(a)
-    return a if a.dtype == np.float32 else a.astype(np.float64, copy=False)
-
-
 def _inputs(measured_counts, synthetic_counts, ctx: Context, candidates, edge_lines: int, synthetic_noise,
             valid, bands, pixel_variance, pixel_covariance) -> _Inputs:
     """``attribute``'s arguments checked (a ValueError naming the one that is wrong) and cut to the fitted bands."""
@@ -261,10 +254,11 @@ def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negli
     blobs: list = []
     for _ in range(2 if objects else 0):
         model = prob.model([f.pair for f in fits])
-        phi = max(1.0, float((prob.white(inp.m - model)[used] ** 2).sum()) / max(used.sum() * bands, 1))
-        new = _blobs(prob, model, inp.ctx, used, phi, settings.bic_threshold, min_contrast=rel.min_contrast,
+        w = prob.white_residual(model)
+        phi = max(1.0, _sum_squares(w, used) / max(used.sum() * bands, 1))
+        new = _blobs(prob, model, w, inp.ctx, used, phi, settings.bic_threshold, min_contrast=rel.min_contrast,
                      min_area_px=rel.min_area_px, min_sigma=rel.min_sigma)
-        del model
+        del model, w
         log(f"attribution: {len(new)} localised misfit(s) found on every pixel")
         if not new:
             break
@@ -277,6 +271,20 @@ def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negli
         fits, rows = selector.run(fit_mask(), start=fits)
         table += rows
     return _Found(fits, blobs, used, table, fit_prob, fit_mask())
+
+
+def _residual(m: np.ndarray, model: np.ndarray, bands, block_lines: int = 64) -> np.ndarray:
+    """``m - model[:, :, bands]`` in ``m``'s dtype (float32 at the full panorama), a block of lines at a time."""
+    out = np.empty(m.shape, m.dtype)
+    for lo in range(0, len(m), block_lines):
+        out[lo:lo + block_lines] = m[lo:lo + block_lines] - model[lo:lo + block_lines][:, :, bands]
+    return out
+
+
+def _sum_squares(w: np.ndarray, mask: np.ndarray, block_lines: int = 64) -> float:
+    """Sum of the squares of ``w``'s ``mask`` pixels, in float64, a block of lines at a time (no copy of the scan)."""
+    return float(sum((np.asarray(w[lo:lo + block_lines][mask[lo:lo + block_lines]], float) ** 2).sum()
+                     for lo in range(0, len(w), block_lines)))
 
 
 @contextlib.contextmanager
@@ -326,9 +334,11 @@ def _after(inp: _Inputs, prob: _Problem, found: _Found) -> _After:
         model[region] += values
     valid, bands = inp.valid, inp.m.shape[2]
     n_all = int(valid.sum()) * bands
-    ssr_before, _, w_before = prob.ssr([], valid)
-    w_after = prob.white(inp.m - model[:, :, inp.fit_bands])
-    ssr_after = float((w_after[valid] ** 2).sum()) + prob.correction(chain, valid)[0]
+    # The whitened residuals are kept in float32 (at the full panorama each is 0.3 GB so, 0.6 GB in float64).
+    w_before = prob.white_residual(prob.model([]))
+    ssr_before = _sum_squares(w_before, valid)
+    w_after = prob.white_residual(model, inp.fit_bands)
+    ssr_after = _sum_squares(w_after, valid) + prob.correction(chain, valid)[0]
     k_total = sum(len(f.x) for f in found.fits) + len(found.blobs) * (bands + 3)
     return _After(model, patches, w_before, w_after, float(ssr_before / n_all),
                   float(ssr_after / max(n_all - k_total, 1)), k_total, fills, objects)
@@ -379,7 +389,7 @@ def _residual_report(inp: _Inputs, prob: _Problem, found: _Found, after: _After,
     and the before/after diagnostics written into ``diagnostics``."""
     m, ctx, valid = inp.m, inp.ctx, inp.valid
     n_all = int(valid.sum()) * m.shape[2]
-    resid_before, resid_after = m - inp.s, m - after.model_after_full[:, :, inp.fit_bands]
+    resid_before, resid_after = m - inp.s, _residual(m, after.model_after_full, inp.fit_bands)
     diag_before = _diagnostics(resid_before, after.w_before, prob, ctx, valid)
     diag_after = _diagnostics(resid_after, after.w_after, prob, ctx, valid)
     bias_cov_white = None
@@ -391,9 +401,9 @@ def _residual_report(inp: _Inputs, prob: _Problem, found: _Found, after: _After,
         beside_model = prob.model([f.pair for f in beside])
         for region, values in after.patches:
             beside_model[region] += values[:, inp.fit_bands]
-        w_test = prob.white(m - beside_model)
+        w_test = prob.white_residual(beside_model)
         del beside_model
-        chi2_test = float((w_test[valid] ** 2).sum()) / max(n_all - after.k_total - sum(len(f.x) for f in extra), 1)
+        chi2_test = _sum_squares(w_test, valid) / max(n_all - after.k_total - sum(len(f.x) for f in extra), 1)
         diagnostics["nuisance"] = [{"name": f.cand.name, "params": f.cand.params(f.x)} for f in extra]
     unexplained = _unexplained(w_test, resid_after, chi2_test, ctx, valid, diag_after, bias_cov_white)
     cov = prob.cov_resid
