@@ -109,6 +109,11 @@ class Context:
         # Sent to another process (a Dask worker) without its derived cubes: the worker makes its own.
         return {**self.__dict__, "_derived": {}}
 
+    def forget_derived(self) -> None:
+        """Drop the derived cubes: a material's blurred light is 0.7 GB of every band at the full panorama."""
+        with _DERIVED_LOCK:
+            self._derived = {}
+
     def __post_init__(self):
         self.shutter_closed = np.asarray(self.shutter_closed, bool)
         self.gain = np.asarray(self.gain, float)
@@ -320,11 +325,10 @@ def _defocus(x, p, ctx, sl):
     sub = np.ascontiguousarray(x[:, c0:], np.float64)
     along = np.zeros_like(sub)
     _gather_lines(sub, taps, half, along)
-    out = np.array(x, np.float64)
-    block = np.zeros_like(sub)
-    _gather_samples(along, taps, half, block)
-    out[:, c0:] = block
-    return out
+    sub.fill(0.0)
+    _gather_samples(along, taps, half, sub)
+    x[:, c0:] = sub  # x is the caller's own signal (``_apply_to``)
+    return x
 
 
 @njit(cache=True, nogil=True)
@@ -437,11 +441,13 @@ def _material_scale(x, p, ctx, sl, to_rad, from_rad):
         if ctx.psf_px is not None:
             from sim.sensor import apply_psf
 
-            own = apply_psf(own, *ctx.psf_px)
+            own = apply_psf(own, *ctx.psf_px, overwrite_input=True)
         with _DERIVED_LOCK:  # a cube each: the latest few only
             kept = list(ctx._derived.items())[-(MATERIAL_LIGHTS_KEPT - 1):] if MATERIAL_LIGHTS_KEPT > 1 else []
             ctx._derived = {**dict(kept), key: own}
-    return x + from_rad((p["factor"] - 1.0) * own)
+    for lo in range(0, len(x), 64):  # x is the caller's own signal (``_apply_to``); no cube of temporaries
+        x[lo:lo + 64] += from_rad((p["factor"] - 1.0) * own[lo:lo + 64])
+    return x
 
 
 def _specular(x, p, ctx, sl, to_rad, from_rad):
@@ -534,7 +540,10 @@ def _apply_to(name: str, params: Mapping, out: np.ndarray, ctx: Context, domain:
         return out
     sl = ctx.open_lines
     bias_open = bias[sl]
-    signal = out[sl] - bias_open
+    # The open lines' signal, in place (a view of ``out``): an operator may write to it and return it. At the
+    # full panorama each float64 cube of every band is 0.7 GB.
+    signal = out[sl]
+    signal -= bias_open
     if name in _SIGNAL_OPS:
         new = _SIGNAL_OPS[name](signal, p, ctx, sl)
     else:

@@ -160,7 +160,8 @@ def psf_kernel(sigma_x_px: float, sigma_y_px: float, size: int = 7) -> np.ndarra
     return np.outer(_gauss_1d(sigma_y_px, size), _gauss_1d(sigma_x_px, size))
 
 
-def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int = 7, dtype=None) -> np.ndarray:
+def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int = 7, dtype=None,
+              overwrite_input: bool = False) -> np.ndarray:
     """Blur each band of ``cube`` ``(lines, samples, bands)`` by the normalised ``psf_kernel``.
 
     The kernel is separable, so it is applied as two 1-D passes (lines, then
@@ -169,20 +170,24 @@ def apply_psf(cube: np.ndarray, sigma_x_px: float, sigma_y_px: float, size: int 
     so a flat field stays flat and keeps its mean. A zero sigma leaves that
     axis unblurred. The passes sum in float64; the result has ``dtype`` (default: the input's floating
     dtype). A float32 cube is read as it is, each value widened as a float64 copy of it would hold it.
+    ``overwrite_input``: a contiguous float64 ``cube`` may take the second pass's sums (the same bits; one cube
+    of temporaries fewer, 0.7 GB of every band at the full panorama); otherwise the input is never changed.
     """
     cube = np.asarray(cube)
     if dtype is None:
         dtype = cube.dtype if np.issubdtype(cube.dtype, np.floating) else np.float64
-    out = cube if cube.dtype == np.float32 else cube.astype(np.float64, copy=False)  # the input is never changed
+    out = cube if cube.dtype == np.float32 else cube.astype(np.float64, copy=False)
+    spare = cube if overwrite_input and cube.dtype == np.float64 and cube.flags.c_contiguous else None
     for axis, sigma in ((0, sigma_y_px), (1, sigma_x_px)):
         if sigma > 0:
             k = _gauss_1d(sigma, size)
             k = k / k.sum()
             if out.ndim == 3 and np.array_equal(k, k[::-1]):
-                out = _symmetric_pass(np.ascontiguousarray(out), k, axis, np.empty(out.shape))
+                free = spare if spare is not None and out is not spare else np.empty(out.shape)
+                out = _symmetric_pass(np.ascontiguousarray(out), k, axis, free)
             else:
                 out = ndimage.correlate1d(out.astype(np.float64, copy=False), k, axis=axis, mode="reflect")
-    return out.astype(dtype, copy=out is cube)
+    return out.astype(dtype, copy=out is cube and spare is None)
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -257,10 +257,14 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print, sched
     metrics_before = json.loads((record / "validation" / "metrics.json").read_text())
     log("loop: re-running the validation metrics on the twin with the fitted effects")
     quick = rec.cube.shape[1] * rec.lines < 400_000
-    metrics_after, _ = validate_pair(as_image(meas_rad[open_]), as_image(after_rad[open_]),
-                                     np.asarray(inst.band_center_nm), bbl, as_image(ctx.material[open_]),
-                                     dict(enumerate(ctx.material_names)), quick=quick, seed=seed)
-    del meas_rad, after_rad
+    # What the validation reads, and nothing more held beside it (at the full panorama the twin's radiance,
+    # its noise and the whole-scan cubes are 0.4 GB each).
+    pair = as_image(meas_rad[open_]), as_image(after_rad[open_])
+    material, material_names = as_image(ctx.material[open_]), dict(enumerate(ctx.material_names))
+    del meas_rad, after_rad, twin, twin_radiance, noise, ctx
+    metrics_after, _ = validate_pair(*pair, np.asarray(inst.band_center_nm), bbl, material, material_names,
+                                     quick=quick, seed=seed)
+    del pair
     validate.free_cycles()
     effects = write_objects(out, tuple(result.effects), result.objects, **wl)
     diagnostics = dict(result.diagnostics)

@@ -272,3 +272,14 @@ def test_pixel_directions_accepts_one_pose(misi):
     rolled = pixel_directions(inst, Pose(0, 0, 0, roll_deg=90.0, yaw_deg=0.0), oversampling=1)
     # Rolled 90 deg about the boresight, the mirror scans horizontally: elevations stay ~0.
     assert np.abs(rolled[..., 2]).max() < 1e-12
+
+
+def test_psf_over_its_own_input_gives_the_same_bits():
+    """``overwrite_input`` (the loop's full-band material light) reuses the input for the second pass: the
+    same sums, the same bits as the blur that leaves its input alone."""
+    cube = np.random.default_rng(3).random((12, 9, 4))
+    kept = apply_psf(cube, 1.1, 0.8)
+    again = cube.copy()
+    out = apply_psf(again, 1.1, 0.8, overwrite_input=True)
+    np.testing.assert_array_equal(out, kept)
+    assert out is again  # written over, not copied

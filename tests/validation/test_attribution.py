@@ -463,3 +463,26 @@ def test_fit_lines_keep_blocks_with_their_margins_and_dark_lines_spread_over_eac
     assert fitted[closed[keep]].all()
     monkeypatch.setattr(select, "FIT_PX", 10 ** 6)
     assert select.fit_lines(closed, valid) is None  # a small scan: every line
+
+
+@pytest.mark.filterwarnings("ignore:Mean of empty slice")  # the oracle's invalid pixels: NaN, as the sums give
+def test_residual_sums_a_block_at_a_time_are_the_whole_scan_means():
+    """The diagnostics' sums, made a few lines at a time (the full panorama's cubes), against numpy's nanmeans
+    over the whole cube as the diagnostics once took them."""
+    from validation.attribution.diagnostics import _residual_sums
+
+    rng = np.random.default_rng(7)
+    w, resid = rng.normal(size=(11, 6, 4)).astype(np.float32), rng.normal(size=(11, 6, 4)).astype(np.float32)
+    var = rng.uniform(0.5, 2.0, 4)
+    closed = np.zeros(11, bool)
+    closed[:2] = closed[-2:] = True
+    valid = rng.random((11, 6)) > 0.2
+    s = _residual_sums(resid, w, var, closed, valid, block_lines=3)
+    e = np.where(valid[:, :, None], np.asarray(w, float) ** 2, np.nan)
+    ev = np.where(valid[:, :, None], np.asarray(resid, float) ** 2 / var, np.nan)
+    r = np.where(valid[:, :, None], np.asarray(resid, float), np.nan)
+    for k, lines in enumerate((~closed, closed)):
+        assert s.chi2[k] / s.pixels[k] == pytest.approx(np.nanmean(e[lines]), rel=1e-12)
+        np.testing.assert_allclose(s.band_chi2[k] / s.pixels[k], np.nanmean(ev[lines], axis=(0, 1)), rtol=1e-12)
+        np.testing.assert_allclose(s.residual[k] / s.pixels[k], np.nanmean(r[lines], axis=(0, 1)), rtol=1e-10)
+    np.testing.assert_allclose(s.pixel_chi2, np.nanmean(e, axis=2), rtol=1e-12)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage, stats
@@ -53,19 +54,21 @@ def _diagnostics(resid: np.ndarray, w: np.ndarray, prob: _Problem, ctx: Context,
 
 def _diagnostics_of(resid, w, prob, ctx, valid) -> dict:
     closed = ctx.shutter_closed
-    var = np.diag(prob.cov_resid).astype(resid.dtype)  # float32 residuals stay float32 (0.3 GB a cube at full size)
-    e = np.where(valid[:, :, None], w * w, np.nan)  # whitened squares, mean 1 under noise
-    ev = np.where(valid[:, :, None], resid * resid / var, np.nan)  # per-band, band-normalised
+    sums = _residual_sums(resid, w, np.diag(prob.cov_resid), closed, valid)
+    pix = sums.pixel_chi2
     open_ = ~closed
-    out = {"chi2_dof_by_band": np.nanmean(ev[open_], axis=(0, 1)),
-           "chi2_dof_by_line": np.nanmean(e, axis=(1, 2)),
-           "chi2_dof_by_sample": np.nanmean(e[open_], axis=(0, 2)),
-           "chi2_dof_open": float(np.nanmean(e[open_])) if open_.any() else None,
-           "chi2_dof_closed": float(np.nanmean(e[closed])) if closed.any() else None,
-           "mean_residual_open_counts": np.nanmean(np.where(valid[:, :, None], resid, np.nan)[open_], axis=(0, 1)),
-           "mean_residual_closed_counts": (np.nanmean(np.where(valid[:, :, None], resid, np.nan)[closed],
-                                                      axis=(0, 1)) if closed.any() else None)}
-    pix = np.nanmean(e, axis=2)
+
+    def mean(total, n):
+        return total / n if n else float("nan")
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = {"chi2_dof_by_band": sums.band_chi2[0] / sums.pixels[0],
+               "chi2_dof_by_line": np.nanmean(pix, axis=1),
+               "chi2_dof_by_sample": np.nanmean(pix[open_], axis=0),
+               "chi2_dof_open": mean(sums.chi2[0], sums.pixels[0]) if open_.any() else None,
+               "chi2_dof_closed": mean(sums.chi2[1], sums.pixels[1]) if closed.any() else None,
+               "mean_residual_open_counts": sums.residual[0] / sums.pixels[0],
+               "mean_residual_closed_counts": sums.residual[1] / sums.pixels[1] if closed.any() else None}
     sl = ctx.open_lines
     if ctx.material is not None:
         mats = {}
@@ -86,6 +89,40 @@ def _diagnostics_of(resid, w, prob, ctx, valid) -> dict:
                                     float(pix[sl][(r >= edges[i]) & (r <= edges[i + 1]) & valid[sl]].mean())
                                     for i in range(4)}
     return out
+
+
+@dataclass(frozen=True)
+class _ResidualSums:
+    """A residual's sums over its valid pixels, (open, closed) lines each: whitened squares (``chi2``), squares
+    over each band's variance (``band_chi2``, per band), the residual per band, and the pixels counted; and
+    each pixel's mean whitened square over the bands (``pixel_chi2``, NaN where not valid)."""
+
+    chi2: tuple
+    band_chi2: tuple
+    residual: tuple
+    pixels: tuple
+    pixel_chi2: np.ndarray
+
+
+def _residual_sums(resid, w, var, closed, valid, block_lines: int = 64) -> _ResidualSums:
+    """The sums a block of lines at a time, in float64 (at the full panorama each cube of the whole scan is
+    0.3-0.7 GB, and the diagnostics once made eight)."""
+    lines, samples, bands = w.shape
+    pix = np.full((lines, samples), np.nan)
+    chi2, band, res, n = np.zeros(2), np.zeros((2, bands)), np.zeros((2, bands)), np.zeros(2, int)
+    for lo in range(0, lines, block_lines):
+        blk = slice(lo, lo + block_lines)
+        e = np.asarray(w[blk], float) ** 2
+        pix[blk] = np.where(valid[blk], e.mean(axis=2), np.nan)
+        for k, state in enumerate((False, True)):
+            use = valid[blk] & (closed[blk] == state)[:, None]
+            if use.any():
+                r = np.asarray(resid[blk][use], float)
+                chi2[k] += e[use].sum()
+                band[k] += (r * r / var).sum(axis=0)
+                res[k] += r.sum(axis=0)
+                n[k] += int(use.sum())
+    return _ResidualSums(tuple(chi2 / bands), tuple(band), tuple(res), tuple(n), pix)
 
 
 def _rms(resid, ctx, valid, gain=None) -> dict:

@@ -172,8 +172,10 @@ class _Problem:
             self.wz2 = ((z @ self.wt) ** 2).sum(axis=2)
 
     def model(self, chain) -> np.ndarray:
-        out = apply_all(chain, self.base, self.ctx)
-        return out + self.noise if self.exact else out
+        out = apply_all(chain, self.base, self.ctx)  # a new array
+        if self.exact:
+            out += self.noise
+        return out
 
     def white(self, cube, where=None) -> np.ndarray:
         """Whitened residuals: the dark-line band covariance, and per pixel the model's sampling variance.
