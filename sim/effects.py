@@ -437,7 +437,8 @@ def _material_scale(x, p, ctx, sl, to_rad, from_rad):
     with _DERIVED_LOCK:
         own = ctx._derived.get(key)
     if own is None:  # the fit asks for it at every trial factor: blurred once
-        own = material_weight(ctx, p["material"])[sl][:, :, None] * np.asarray(ctx.scene_radiance[sl], float)
+        own = np.array(ctx.scene_radiance[sl], float)
+        own *= material_weight(ctx, p["material"])[sl][:, :, None]
         if ctx.psf_px is not None:
             from sim.sensor import apply_psf
 
@@ -516,7 +517,10 @@ def _apply_to(name: str, params: Mapping, out: np.ndarray, ctx: Context, domain:
     if spec.stage == "counts" and domain != "counts":
         raise ValueError(f"{name}: acts on raw counts; apply it with domain='counts'")
     if name == "stray_light":
-        out[_open_lines(ctx)] += spectral_values(p, "counts", ctx.wavelength_nm, ctx.span_nm)
+        light, open_ = spectral_values(p, "counts", ctx.wavelength_nm, ctx.span_nm), _open_lines(ctx)
+        for lo in range(0, len(out), 64):  # a block at a time: a masked += copies what it selects
+            block = out[lo:lo + 64]
+            block[open_[lo:lo + 64]] += light
         return out
     if name == "dark_drift":
         c0, c1 = _dark_centres(ctx)
