@@ -437,7 +437,7 @@ def _material_scale(x, p, ctx, sl, to_rad, from_rad):
     with _DERIVED_LOCK:
         own = ctx._derived.get(key)
     if own is None:  # the fit asks for it at every trial factor: blurred once
-        own = np.array(ctx.scene_radiance[sl], float)
+        own = np.array(ctx.scene_radiance[sl], float, order="C")  # a record's cube is band-interleaved on disk
         own *= material_weight(ctx, p["material"])[sl][:, :, None]
         if ctx.psf_px is not None:
             from sim.sensor import apply_psf

@@ -209,8 +209,10 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print, sched
     twin = twin_setup(record)
     rec, inst, model_ctx, twin_radiance, ctx, noise = (twin.rec, twin.inst, twin.model_ctx, twin.radiance,
                                                        twin.ctx, twin.noise)
-    measured = np.asarray(rec.cube, np.float32)
-    synthetic = np.asarray(envi.open_cube(record / "sim" / "raw.hdr"), np.float32)
+    # In C order: the cubes are band-interleaved on disk, and every whitening (a matrix product) and blur of a
+    # cube in another order first makes a C-ordered copy of it.
+    measured = np.ascontiguousarray(rec.cube, np.float32)
+    synthetic = np.ascontiguousarray(envi.open_cube(record / "sim" / "raw.hdr"), np.float32)
     candidates = [c for c in ALL if rerender or c != "sun_azimuth"]
     def rerendered(name, params):
         from dataclasses import replace

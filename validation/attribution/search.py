@@ -320,6 +320,7 @@ class _After:
 def _after(inp: _Inputs, prob: _Problem, found: _Found) -> _After:
     chain = [f.pair for f in found.fits]
     noise = inp.noise_full
+    inp.ctx.forget_derived()  # the fitted bands' material light (0.6 GB at full size): made again if needed
     model = apply_all(chain, inp.s_full - noise if noise is not None else inp.s_full, inp.ctx_full)
     inp.ctx_full.forget_derived()  # the caller's context: it would hold a material's light of every band
     if noise is not None:
