@@ -486,3 +486,24 @@ def test_residual_sums_a_block_at_a_time_are_the_whole_scan_means():
         np.testing.assert_allclose(s.band_chi2[k] / s.pixels[k], np.nanmean(ev[lines], axis=(0, 1)), rtol=1e-12)
         np.testing.assert_allclose(s.residual[k] / s.pixels[k], np.nanmean(r[lines], axis=(0, 1)), rtol=1e-10)
     np.testing.assert_allclose(s.pixel_chi2, np.nanmean(e, axis=2), rtol=1e-12)
+
+
+def test_rms_a_block_at_a_time_is_the_whole_scan_rms():
+    """The before/after RMS (counts, and radiance less the dark lines' mean), made 64 lines at a time, against
+    the whole open-and-valid selection at once."""
+    from types import SimpleNamespace
+
+    from validation.attribution.diagnostics import _rms
+
+    rng = np.random.default_rng(11)
+    resid = rng.normal(size=(150, 5, 3)).astype(np.float32)
+    closed = np.zeros(150, bool)
+    closed[:10] = closed[-10:] = True
+    valid, gain = rng.random((150, 5)) > 0.3, np.array([0.5, 1.0, 2.0])
+    ctx = SimpleNamespace(shutter_closed=closed)
+    for g in (None, gain):
+        r = resid if g is None else g * (resid - resid[closed].mean(axis=(0, 1)))
+        x = np.asarray(r, float)[~closed][valid[~closed]]
+        got = _rms(resid, ctx, valid, g)
+        assert got["rms"] == pytest.approx(np.sqrt((x * x).mean()), rel=1e-6)
+        np.testing.assert_allclose(got["rms_by_band"], np.sqrt((x * x).mean(axis=0)), rtol=1e-6)

@@ -128,12 +128,16 @@ def _residual_sums(resid, w, var, closed, valid, block_lines: int = 64) -> _Resi
 def _rms(resid, ctx, valid, gain=None) -> dict:
     """RMS of the residual over the open valid pixels, overall and by band (counts, or radiance with ``gain``)."""
     closed = ctx.shutter_closed
-    r = resid
-    if gain is not None:
-        # calibrated radiance: each cube's bias is its dark lines' mean, so the residual's is subtracted
-        r = gain * (resid - resid[closed].mean(axis=(0, 1)))
-    x = r[~closed][valid[~closed]]
-    return {"rms": float(np.sqrt((x * x).mean())), "rms_by_band": np.sqrt((x * x).mean(axis=0))}
+    # calibrated radiance: each cube's bias is its dark lines' mean, so the residual's is subtracted
+    offset = resid[closed].mean(axis=(0, 1)) if gain is not None else 0.0
+    scale = gain if gain is not None else 1.0
+    squares, n = np.zeros(resid.shape[2]), 0
+    for lo in range(0, len(resid), 64):  # a block of lines at a time: no copy of the scan
+        use = valid[lo:lo + 64] & ~closed[lo:lo + 64, None]
+        x = scale * (np.asarray(resid[lo:lo + 64][use], float) - offset)
+        squares += (x * x).sum(axis=0)
+        n += len(x)
+    return {"rms": float(np.sqrt(squares.sum() / (n * resid.shape[2]))), "rms_by_band": np.sqrt(squares / n)}
 
 
 def _spectral_shape(spectrum: np.ndarray, wavelength: np.ndarray) -> str:
