@@ -136,7 +136,8 @@ def _pair(measured, synthetic, wavelength_nm, bbl, material, material_names, qui
     if good.size == 0:
         raise ValueError("no good bands")
     return _Pair(meas=meas, syn=syn, mg=np.ascontiguousarray(meas[..., good], dtype=np.float64),
-                 sg=np.ascontiguousarray(syn[..., good], dtype=np.float64), wl=wl, good=good, good_mask=good_mask, mat=mat,
+                 sg=np.ascontiguousarray(syn[..., good], dtype=np.float64), wl=wl, good=good,
+                 good_mask=good_mask, mat=mat,
                  names=names, cfg=settings_for(quick), rng=np.random.default_rng(seed),
                  step=_report.display_stride((R, C)), shape=(R, C, B))
 
