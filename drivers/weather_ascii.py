@@ -251,7 +251,9 @@ def parse_line(raw: bytes | str, *, crc: bool = False) -> Message:
         text = body.decode("ascii")
     except UnicodeDecodeError:
         raise ProtocolError(DEVICE, "reply is not ASCII", raw=data) from None
-    if any(not (" " <= c <= "~") for c in text):
+    # The CRC's 3 characters are 0x40 | 6 bits: 0x7F (DEL) is one of them, not a control character of the line.
+    printable = text[:-3] if crc else text
+    if any(not (" " <= c <= "~") for c in printable):
         raise ProtocolError(DEVICE, "reply has control characters", raw=data)
     if crc:
         if len(text) < 5:

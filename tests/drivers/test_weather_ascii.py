@@ -461,3 +461,13 @@ def test_a_late_reply_of_the_other_form_is_skipped_and_a_garbled_one_of_ours_ref
     bad = (text + "AAA").encode() + b"\r\n"
     with pytest.raises(ProtocolError, match="CRC"):
         dev._transact(_Line(bad, ours), "R1", 1.0)
+
+
+def test_a_crc_character_may_be_del():
+    """The CRC's characters are 0x40 | 6 bits, so 0x7F (DEL) is one of them: CI's reply of the emulated station,
+    refused once as "control characters" when the readings' values happened to give it."""
+    line = b"0r5,Th=24.2C,Vh=12.0N,Vs=12.0V,Vr=3.500V,Id=HEL___O\x7fs\r\n"
+    assert crc_text(line[:-5].decode()) == "O\x7fs"
+    assert parse_line(line, crc=True).fields
+    with pytest.raises(ProtocolError, match="control characters"):
+        parse_line(b"0r5,Th=24.2C,\x7fVh=12.0N" + crc_text("0r5,Th=24.2C,\x7fVh=12.0N").encode() + b"\r\n", crc=True)
