@@ -25,6 +25,7 @@ from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
+from textual.css.query import NoMatches
 from textual.screen import ModalScreen
 from textual.widgets import Button, ContentSwitcher, Footer, Header, Label, ProgressBar, RichLog, Static
 
@@ -232,10 +233,13 @@ class OperatorApp(App):
             return
         if not self.default_screen.is_attached:
             return  # the app closed while the requests were out: nothing left to draw on
+        try:
+            log = self.query_one("#events", RichLog)
+        except NoMatches:
+            return  # closing: the screen is still attached while its widgets are being removed (CI saw it)
         # ``status`` and the panels change together (no await between), so what the app holds is what it shows.
         self.status = status
         self.sub_title = str(self.socket_path)
-        log = self.query_one("#events", RichLog)
         for ev in events:
             self.events_seq = max(self.events_seq, ev["seq"])
             # An event that carries its own sentence (``message``) is shown as that sentence.
