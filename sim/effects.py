@@ -421,6 +421,16 @@ def material_weight(ctx: Context, material) -> np.ndarray:
     return w
 
 
+#: Lines a whole-scan step takes at a time: its temporaries are that many lines (24 MB of float64 at the full
+#: panorama's 800 samples x 70 bands), not a cube of the scan (0.7 GB).
+BLOCK_LINES = 64
+
+
+def line_blocks(lines: int, block_lines: int = BLOCK_LINES) -> list[slice]:
+    """Slices that cover ``range(lines)``, ``block_lines`` lines each."""
+    return [slice(lo, min(lo + block_lines, lines)) for lo in range(0, lines, block_lines)]
+
+
 #: Materials' blurred light kept per context: one for each thread that fits a material's change beside another.
 MATERIAL_LIGHTS_KEPT = 2
 _DERIVED_LOCK = threading.Lock()
@@ -446,8 +456,8 @@ def _material_scale(x, p, ctx, sl, to_rad, from_rad):
         with _DERIVED_LOCK:  # a cube each: the latest few only
             kept = list(ctx._derived.items())[-(MATERIAL_LIGHTS_KEPT - 1):] if MATERIAL_LIGHTS_KEPT > 1 else []
             ctx._derived = {**dict(kept), key: own}
-    for lo in range(0, len(x), 64):  # x is the caller's own signal (``_apply_to``); no cube of temporaries
-        x[lo:lo + 64] += from_rad((p["factor"] - 1.0) * own[lo:lo + 64])
+    for b in line_blocks(len(x)):  # x is the caller's own signal (``_apply_to``); no cube of temporaries
+        x[b] += from_rad((p["factor"] - 1.0) * own[b])
     return x
 
 
@@ -518,9 +528,9 @@ def _apply_to(name: str, params: Mapping, out: np.ndarray, ctx: Context, domain:
         raise ValueError(f"{name}: acts on raw counts; apply it with domain='counts'")
     if name == "stray_light":
         light, open_ = spectral_values(p, "counts", ctx.wavelength_nm, ctx.span_nm), _open_lines(ctx)
-        for lo in range(0, len(out), 64):  # a block at a time: a masked += copies what it selects
-            block = out[lo:lo + 64]
-            block[open_[lo:lo + 64]] += light
+        for b in line_blocks(len(out)):  # a block at a time: a masked += copies what it selects
+            block = out[b]
+            block[open_[b]] += light
         return out
     if name == "dark_drift":
         c0, c1 = _dark_centres(ctx)

@@ -8,6 +8,8 @@ writes files.
 
 from __future__ import annotations
 
+import gc
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,6 +101,15 @@ def validate_pair(measured, synthetic, wavelength_nm, bbl, material, material_na
     -------
     (metrics, figures): a JSON-serialisable dict and {name: PNG bytes}.
     """
+    metrics, figures = _validate(measured, synthetic, wavelength_nm, bbl, material, material_names, quick, seed)
+    # matplotlib's mathtext parser (pyparsing) keeps the exceptions it raised, whose tracebacks hold the
+    # metrics' frames and so the pair's float64 cubes: at the full panorama 2.3 GB stayed resident after this
+    # returned, until the collector happened to run.
+    gc.collect()
+    return metrics, figures
+
+
+def _validate(measured, synthetic, wavelength_nm, bbl, material, material_names, quick, seed):
     pair = _pair(measured, synthetic, wavelength_nm, bbl, material, material_names, quick, seed)
     figures: dict[str, bytes] = {}
     metrics: dict = {"input": _input_summary(pair), "settings": dict(pair.cfg, quick=bool(quick), seed=int(seed))}

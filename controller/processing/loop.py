@@ -267,7 +267,6 @@ def run(record: Path, *, rerender: bool = False, seed: int = 0, log=print, sched
     metrics_after, _ = validate_pair(*pair, np.asarray(inst.band_center_nm), bbl, material, material_names,
                                      quick=quick, seed=seed)
     del pair
-    validate.free_cycles()
     effects = write_objects(out, tuple(result.effects), result.objects, **wl)
     diagnostics = dict(result.diagnostics)
     diagnostics["negligible_effects"] = [{k: c[k] for k in ("round", "candidate", "params", "delta_bic")}

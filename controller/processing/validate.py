@@ -80,20 +80,7 @@ def run(record: Path, *, quick: bool | None = None, seed: int = 0, log=print) ->
     if quick is None:
         quick = measured.shape[0] * measured.shape[1] < 400_000
     metrics, figures = validate_pair(measured, synthetic, wl, bbl, material, names, quick=quick, seed=seed)
-    del measured, synthetic
-    free_cycles()
     return write_report(record, metrics, figures)
-
-
-def free_cycles() -> None:
-    """Collect the reference cycles a validation leaves: matplotlib's mathtext parser (pyparsing) keeps the
-    exceptions it raised, whose tracebacks hold the validation's frames and so its float64 copies of both
-    cubes. At the full panorama that was 2.3 GB resident after ``validate_pair`` returned (3.4 GB with the
-    figures' arrays), until the collector happened to run; the loop that follows in the same process started
-    from there."""
-    import gc
-
-    gc.collect()
 
 
 def main(args) -> int:

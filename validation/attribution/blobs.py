@@ -9,7 +9,7 @@ import math
 import numpy as np
 from scipy import ndimage, stats
 
-from sim.effects import Context
+from sim.effects import Context, line_blocks
 from validation.attribution.fit import _Problem
 
 
@@ -109,14 +109,13 @@ def _signal(prob: _Problem, model: np.ndarray, window) -> np.ndarray:
     return model[window] - prob.noise[window] if prob.exact else model[window]
 
 
-def _typical_signal(prob: _Problem, model: np.ndarray, lines: slice, block_lines: int = 64) -> float:
+def _typical_signal(prob: _Problem, model: np.ndarray, lines: slice) -> float:
     """The median over the open lines of the model's signal above the bias [counts], built a block of lines at
     a time into one float64 array (not four of the scan's size)."""
-    n = lines.stop - lines.start
-    a = np.empty((n,) + model.shape[1:])
-    for lo in range(0, n, block_lines):
-        win = slice(lines.start + lo, min(lines.start + lo + block_lines, lines.stop))
-        np.abs(_signal(prob, model, win) - prob.bias[win], out=a[lo:lo + block_lines])
+    a = np.empty((lines.stop - lines.start,) + model.shape[1:])
+    for b in line_blocks(len(a)):
+        win = slice(lines.start + b.start, lines.start + b.stop)
+        np.abs(_signal(prob, model, win) - prob.bias[win], out=a[b])
     return float(np.median(a, overwrite_input=True))
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from scipy import ndimage, stats
 
 from sim.dark_lines import distinct_dark_regions
-from sim.effects import Context
+from sim.effects import BLOCK_LINES, Context, line_blocks
 from sim.sensor import covariance_from_dark
 from validation.attribution.fit import _Problem, _corr_area
 from validation.attribution.settings import _Z95
@@ -104,14 +104,13 @@ class _ResidualSums:
     pixel_chi2: np.ndarray
 
 
-def _residual_sums(resid, w, var, closed, valid, block_lines: int = 64) -> _ResidualSums:
+def _residual_sums(resid, w, var, closed, valid, block_lines: int = BLOCK_LINES) -> _ResidualSums:
     """The sums a block of lines at a time, in float64 (at the full panorama each cube of the whole scan is
     0.3-0.7 GB, and the diagnostics once made eight)."""
     lines, samples, bands = w.shape
     pix = np.full((lines, samples), np.nan)
     chi2, band, res, n = np.zeros(2), np.zeros((2, bands)), np.zeros((2, bands)), np.zeros(2, int)
-    for lo in range(0, lines, block_lines):
-        blk = slice(lo, lo + block_lines)
+    for blk in line_blocks(lines, block_lines):
         e = np.asarray(w[blk], float) ** 2
         pix[blk] = np.where(valid[blk], e.mean(axis=2), np.nan)
         for k, state in enumerate((False, True)):
@@ -132,9 +131,9 @@ def _rms(resid, ctx, valid, gain=None) -> dict:
     offset = resid[closed].mean(axis=(0, 1)) if gain is not None else 0.0
     scale = gain if gain is not None else 1.0
     squares, n = np.zeros(resid.shape[2]), 0
-    for lo in range(0, len(resid), 64):  # a block of lines at a time: no copy of the scan
-        use = valid[lo:lo + 64] & ~closed[lo:lo + 64, None]
-        x = scale * (np.asarray(resid[lo:lo + 64][use], float) - offset)
+    for b in line_blocks(len(resid)):  # a block of lines at a time: no copy of the scan
+        use = valid[b] & ~closed[b, None]
+        x = scale * (np.asarray(resid[b][use], float) - offset)
         squares += (x * x).sum(axis=0)
         n += len(x)
     return {"rms": float(np.sqrt(squares.sum() / (n * resid.shape[2]))), "rms_by_band": np.sqrt(squares / n)}

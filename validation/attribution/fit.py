@@ -12,7 +12,7 @@ import numpy as np
 from scipy import optimize
 
 from sim.dark_lines import distinct_dark_regions
-from sim.effects import EFFECTS, ORDER, Context, apply_all
+from sim.effects import EFFECTS, ORDER, Context, apply_all, line_blocks
 from sim.sensor import correlated_noise, covariance_from_dark
 from validation.attribution.settings import _LAGS
 
@@ -192,13 +192,12 @@ class _Problem:
             level = self.level[where]
         return self._white_levels(cube, level)
 
-    def white_residual(self, model: np.ndarray, bands=None, block_lines: int = 64) -> np.ndarray:
+    def white_residual(self, model: np.ndarray, bands=None) -> np.ndarray:
         """The whitened residual ``measured - model`` [float32], a block of lines at a time: at the full panorama
         each float64 cube of the whole scan is 0.6 GB, and this needs none. ``bands``: the bands of ``model``
         that the measured cube holds (default all)."""
         out = np.empty(self.m.shape, np.float32)
-        for lo in range(0, len(model), block_lines):
-            lines = slice(lo, lo + block_lines)
+        for lines in line_blocks(len(model)):
             mod = model[lines] if bands is None else model[lines][:, :, bands]
             out[lines] = self.white(self.m[lines] - mod, lines)
         return out

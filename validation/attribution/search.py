@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from sim.effects import EFFECTS, Context, apply_all, linearise, spectral_values
+from sim.effects import EFFECTS, Context, apply_all, line_blocks, linearise, spectral_values
 from sim.object_patch import object_patch
 from validation.findings import Finding
 from validation.jsonable import jsonable
@@ -273,18 +273,17 @@ def _search(inp: _Inputs, prob: _Problem, cands, settings: SearchSettings, negli
     return _Found(fits, blobs, used, table, fit_prob, fit_mask())
 
 
-def _residual(m: np.ndarray, model: np.ndarray, bands, block_lines: int = 64) -> np.ndarray:
+def _residual(m: np.ndarray, model: np.ndarray, bands) -> np.ndarray:
     """``m - model[:, :, bands]`` in ``m``'s dtype (float32 at the full panorama), a block of lines at a time."""
     out = np.empty(m.shape, m.dtype)
-    for lo in range(0, len(m), block_lines):
-        out[lo:lo + block_lines] = m[lo:lo + block_lines] - model[lo:lo + block_lines][:, :, bands]
+    for b in line_blocks(len(m)):
+        out[b] = m[b] - model[b][:, :, bands]
     return out
 
 
-def _sum_squares(w: np.ndarray, mask: np.ndarray, block_lines: int = 64) -> float:
+def _sum_squares(w: np.ndarray, mask: np.ndarray) -> float:
     """Sum of the squares of ``w``'s ``mask`` pixels, in float64, a block of lines at a time (no copy of the scan)."""
-    return float(sum((np.asarray(w[lo:lo + block_lines][mask[lo:lo + block_lines]], float) ** 2).sum()
-                     for lo in range(0, len(w), block_lines)))
+    return float(sum((np.asarray(w[b][mask[b]], float) ** 2).sum() for b in line_blocks(len(w))))
 
 
 @contextlib.contextmanager
